@@ -213,7 +213,7 @@ def _prepare_resume(args):
         ck = ckpt_mod.load(path)
     except ckpt_mod.CheckpointError as e:
         raise UsageError(f"--resume: {e}")
-    import tomllib
+    from taichi_apic.scene.loader import tomllib   # tomli on Python < 3.11
     source = ck.meta.get("scene_source", path)
     scene = scene_from_dict(tomllib.loads(ck.scene_toml), source=f"{path} (scene of {source})")
     scene = replace(scene, source=source)

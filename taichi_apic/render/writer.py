@@ -30,8 +30,10 @@ def _check_image(image) -> np.ndarray:
 
 def _atomic_target(path: Path, suffix: str) -> Path:
     """A fresh temporary file next to ``path`` (hidden, so globs for the real name skip it)."""
+    from taichi_apic.checkpoint import file_mode
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=suffix, dir=path.parent)
     os.close(fd)
+    os.chmod(tmp, file_mode())      # mkstemp makes 0600; give the umask's mode, as open() would
     return Path(tmp)
 
 
