@@ -95,6 +95,13 @@ CASE_NOTES = {
                        "more can land closer to the data without being more accurate.",
     "taylor_green_viscous": "with explicit viscosity the step is bounded by dx^2 / (4 nu), so a finer grid takes "
                             "quadratically more steps and PIC's per-step loss no longer falls with refinement.",
+    "vibrating_bar": "the period error falls as dx (slope 1), the mark of an offset of order dx in where the "
+                     "clamp acts. One particle per cell lands much closer to the exact period than 4 or 16 at the "
+                     "same grid; we read that as a lucky cancellation of that offset, since more particles per cell "
+                     "do not move the error that way.",
+    "taylor_green": "the run is 0.5 s, a quarter of a turn: longer, the flow's hyperbolic points pull the particles "
+                    "apart until cells inside the fluid run empty, and the free-surface treatment of those gaps, "
+                    "not the transfer, then dominates the energy error.",
 }
 
 
@@ -610,6 +617,8 @@ def _case_notes(case, ix, rows):
             s, _ = fit_slope(x, [num(r, "error") for r in pts])
             out.append(f"Convergence in {knob}{' (' + group + ')' if group else ''}: fitted slope {s:.3f}, "
                        f"expected {expected:g} ({why}).")
+    if case.name in CASE_NOTES:
+        out.append("Note: " + CASE_NOTES[case.name][0].upper() + CASE_NOTES[case.name][1:])
     tg = ix.of_case(case.name, "transfer_grid")
     slopes = []
     for t in ("pic", "flip0.95", "flip1", "apic"):
