@@ -6,6 +6,7 @@ their ``ti.static`` branches: an effect that is absent here is never compiled.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import List, Tuple
 
@@ -72,6 +73,50 @@ def describe_collider(s) -> str:
 
 def _collider_text(scene):
     return tuple(describe_collider(c) for c in scene.colliders)
+
+
+CAPACITY_SLACK = 1.25      # default capacity: the interior filled at ppc, plus the volume correction's slack
+
+
+def interior_cells(scene) -> int:
+    """Cells inside the fluid solver's wall band (the band is at least the stencil's minimum)."""
+    d = scene.domain
+    order = getattr(scene.transfer, "order", 2)
+    wall = max(d.wall_cells, 2 if order == 3 else 1)
+    n = 1
+    for c in d.cells:
+        n *= max(c - 2 * wall, 0)
+    return n
+
+
+def particle_capacity(scene, n_initial: int) -> int:
+    """How many particles the solver allocates.
+
+    Without emitters: exactly the seeded count.  With emitters: ``max_particles`` if the
+    scene sets it, else ``ceil(1.25 * ppc_max * interior cells)``, enough for liquid at the
+    densest ppc (emitters and bodies) filling the whole tank inside the wall band, with the
+    25 % over-packing the volume correction leaves alone; never below the seeded count."""
+    if not getattr(scene, "emitters", ()):
+        return int(n_initial)
+    if getattr(scene, "max_particles", None) is not None:
+        return int(scene.max_particles)
+    ppc = max([e.ppc for e in scene.emitters] + [b.ppc for b in scene.bodies])
+    return max(int(n_initial), int(math.ceil(CAPACITY_SLACK * ppc * interior_cells(scene))))
+
+
+def emitter_rate(e, dx: float, dim: int):
+    """Particles per second of a 'rate' emitter (flow m^dim/s -> flow ppc / dx^dim); None for 'fill'."""
+    if e.mode != "rate":
+        return None
+    if e.rate is not None:
+        return float(e.rate)
+    return float(e.flow) * e.ppc / dx ** dim
+
+
+def describe_region(r) -> str:
+    if r.shape == "box":
+        return f"box {tuple(r.min)}-{tuple(r.max)}"
+    return f"{'disk' if len(r.center) == 2 else 'sphere'} centre {tuple(r.center)} radius {r.radius}"
 
 
 def plan(scene) -> Plan:
@@ -162,7 +207,19 @@ def _fluid_stages(p: Plan, scene) -> List[Stage]:
     kind = getattr(pr, "kind", None) or "mgpcg"
     tol = getattr(pr, "tol", None)
     tol = 1e-5 if tol is None else tol
-    st = [Stage("mark_cells", f"SOLID: {solids}; FLUID: holds a particle; else AIR"),
+    st = []
+    emitters = getattr(scene, "emitters", ())
+    if emitters:
+        parts = []
+        for e in emitters:
+            how = ("keep full" if e.mode == "fill"
+                   else f"<= {emitter_rate(e, d.dx, scene.dim):.4g} particles/s")
+            on = f", t in [{e.start:g}, {'inf' if e.stop is None else f'{e.stop:g}'}) s"
+            nozzle = ", holds v inside" if e.set_velocity else ""
+            parts.append(f"{describe_region(e)} {how}, v = {tuple(e.velocity)}{nozzle}{on}")
+        st.append(Stage("emit", "new particles in empty sub-cells (ppc^(1/dim) per cell axis, jittered), "
+                                "C = 0: " + "; ".join(parts)))
+    st += [Stage("mark_cells", f"SOLID: {solids}; FLUID: holds a particle; else AIR"),
           Stage("clear_grid", "zero face mass and momentum"),
           Stage("p2g", _transfer_p2g(p).replace(" (+ force-free copy for v_old)", "") + " per face channel"),
           Stage("grid_update", ", ".join(forces))]
@@ -173,4 +230,8 @@ def _fluid_stages(p: Plan, scene) -> List[Stage]:
            Stage("extrapolate", f"{p.order + 2} rounds: unknown faces take the mean of known neighbours"),
            Stage("g2p", _transfer_g2p(p) + " per component"),
            Stage("advect", "RK2 midpoint through the grid velocity; out of colliders, into the interior")]
+    sinks = getattr(scene, "sinks", ())
+    if sinks:
+        st.append(Stage("sink", "delete particles inside " + "; ".join(describe_region(s) for s in sinks)
+                                + " (stable compaction, order kept)"))
     return st

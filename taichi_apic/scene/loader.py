@@ -28,6 +28,9 @@ except ModuleNotFoundError:  # pragma: no cover - older Pythons with tomli insta
     import tomli as tomllib  # type: ignore[no-redef]
 
 from .schema import (
+    EMITTER_MODES,
+    Emitter,
+    Sink,
     PRESSURE_SOLVERS,
     VELOCITY_FIELDS,
     Pressure,
@@ -70,7 +73,8 @@ SAMPLINGS = ("jitter", "regular")
 # Allowed keys, per table (the order is the order used in messages and when writing).
 # ---------------------------------------------------------------------------
 TOP_KEYS = ("name", "description", "solver", "dim", "gravity", "domain", "transfer", "time",
-            "materials", "bodies", "colliders", "render", "output", "pressure")
+            "materials", "bodies", "colliders", "render", "output", "pressure", "emitters", "sinks",
+            "max_particles")
 PRESSURE_KEYS = ("kind", "tol", "max_iters", "jacobi_iters", "volume_correction")
 DOMAIN_KEYS = ("size", "resolution", "boundary", "wall_cells")
 TRANSFER_KEYS = ("scheme", "flip_alpha", "order")
@@ -96,6 +100,15 @@ COLLIDER_TYPE_KEYS = {
     "box": ("type", "boundary", "friction", "min", "max"),
     "sphere": ("type", "boundary", "friction", "center", "radius"),
 }
+EMITTER_KEYS = ("shape", "material", "min", "max", "center", "radius", "velocity", "mode", "rate", "flow",
+                "ppc", "seed", "start", "stop", "set_velocity")
+_EMITTER_COMMON = ("velocity", "mode", "rate", "flow", "ppc", "seed", "start", "stop", "set_velocity")
+EMITTER_SHAPE_KEYS = {
+    "box": ("shape", "material", "min", "max") + _EMITTER_COMMON,
+    "sphere": ("shape", "material", "center", "radius") + _EMITTER_COMMON,
+}
+SINK_KEYS = ("shape", "min", "max", "center", "radius")
+SINK_SHAPE_KEYS = {"box": ("shape", "min", "max"), "sphere": ("shape", "center", "radius")}
 RENDER_KEYS = ("resolution", "color_by", "particle_radius", "background", "max_speed", "camera")
 CAMERA_KEYS = ("position", "look_at", "up", "fov")
 OUTPUT_KEYS = ("video", "export", "precision", "arch")
@@ -687,6 +700,131 @@ def _colliders(c: _Checker, v: Any) -> Tuple[Collider, ...]:
     return tuple(_collider(c, i, x) for i, x in enumerate(v))
 
 
+def _region(c: _Checker, p: str, t: Dict[str, Any], shape: str, domain: Domain) -> Dict[str, Any]:
+    """min/max (box) or center/radius (sphere) of an emitter or sink, inside the domain box."""
+    dim, size = c.dim, domain.size
+    if shape == "box":
+        lo = c.vector(f"{p}.min", c.required(p, t, "min", f"a list of {dim} numbers (metres)"), dim, _ANY, "min")
+        hi = c.vector(f"{p}.max", c.required(p, t, "max", f"a list of {dim} numbers (metres)"), dim, _ANY, "max")
+        for k in range(dim):
+            if not lo[k] < hi[k]:
+                c.fail(f"{p}.max", f"{_fmt(list(hi))} is not above min {_fmt(list(lo))} on axis {k}",
+                       "min < max on every axis")
+        for key, vec in (("min", lo), ("max", hi)):
+            for k in range(dim):
+                if not 0.0 <= vec[k] <= size[k]:
+                    c.fail(f"{p}.{key}", f"{_fmt(list(vec))} lies outside the domain on axis {k}",
+                           f"0 <= {key} <= size on every axis (size = {_fmt(list(size))})")
+        return dict(min=lo, max=hi)
+    ctr = c.vector(f"{p}.center", c.required(p, t, "center", f"a list of {dim} numbers (metres)"),
+                   dim, _ANY, "center")
+    rad = c.number(f"{p}.radius", c.required(p, t, "radius", "radius > 0 (metres)"), _POS, "radius")
+    for k in range(dim):
+        if not (ctr[k] - rad >= 0.0 and ctr[k] + rad <= size[k]):
+            c.fail(p, f"the sphere of radius {_fmt(rad)} at {_fmt(list(ctr))} pokes out of the domain "
+                      f"on axis {k}",
+                   f"radius <= center <= size - radius on every axis (size = {_fmt(list(size))})")
+    return dict(center=ctr, radius=rad)
+
+
+def _emitter(c: _Checker, i: int, v: Any, domain: Domain, materials, solver: str,
+             bodies: Tuple[Body, ...]) -> Emitter:
+    p = f"emitters[{i}]"
+    t = c.table(p, v, EMITTER_KEYS, "an [[emitters]] table")
+    dim = c.dim
+    shape = c.choice(f"{p}.shape", c.required(p, t, "shape", ", ".join(SHAPES)), SHAPES, "an emitter shape")
+    c.only(p, t, EMITTER_SHAPE_KEYS[shape], f"a {shape} emitter")
+    names = [m.name for m in materials]
+    by_name = {m.name: m for m in materials}
+    default_mat = bodies[0].material
+    mat = c.opt(t, "material", default_mat,
+                lambda x: c.string(f"{p}.material", x, ", ".join(names)))
+    if mat not in names:
+        c.fail(f"{p}.material", f"{mat!r} is not a declared material", ", ".join(names) + _suggest(mat, names))
+    m = by_name[mat]
+    if solver == "fluid" and m.model != "water":
+        c.fail(f"{p}.material",
+               f"{mat!r} is {'an' if m.model[0] in 'aeiou' else 'a'} {m.model} material but solver = \"fluid\" simulates water only",
+               "materials with model = \"water\"")
+    kw: Dict[str, Any] = dict(shape=shape, material=mat)
+    kw.update(_region(c, p, t, shape, domain))
+    kw["velocity"] = c.opt(t, "velocity", (0.0,) * dim,
+                           lambda x: c.vector(f"{p}.velocity", x, dim, _ANY, "velocity"))
+    mode = c.opt(t, "mode", "fill", lambda x: c.choice(f"{p}.mode", x, EMITTER_MODES, "an emitter mode"))
+    kw["mode"] = mode
+    unit = "m^2/s" if dim == 2 else "m^3/s"
+    if mode == "fill":
+        for key in ("rate", "flow"):
+            if key in t:
+                c.fail(f"{p}.{key}", "not a key of a fill emitter (it keeps its region full)",
+                       ", ".join(k for k in EMITTER_SHAPE_KEYS[shape] if k not in ("rate", "flow"))
+                       + "; or mode = \"rate\"")
+    else:
+        if "rate" in t and "flow" in t:
+            c.fail(f"{p}.flow", "rate and flow both given", f"one of rate (particles/s) or flow ({unit})")
+        if "rate" not in t and "flow" not in t:
+            c.fail(f"{p}.rate", "missing required key (mode = \"rate\")",
+                   f"rate > 0 (particles/s) or flow > 0 ({unit})")
+        if "rate" in t:
+            kw["rate"] = c.number(f"{p}.rate", t["rate"], _POS, "rate")
+        else:
+            kw["flow"] = c.number(f"{p}.flow", t["flow"], _POS, "flow")
+    ppc_default = next((b.ppc for b in bodies if b.material == mat), bodies[0].ppc)
+    ppc = c.opt(t, "ppc", ppc_default, lambda x: c.integer(f"{p}.ppc", x, _R(1, 64), "ppc"))
+    k = round(ppc ** (1.0 / dim))
+    if k ** dim != ppc:
+        powers = ", ".join(str(j ** dim) for j in range(1, 65) if j ** dim <= 64)
+        key = f"{p}.ppc" if "ppc" in t else p
+        c.fail(key, f"an emitter needs ppc to be a whole number to the power {dim} (one particle per "
+                    f"sub-cell), got ppc = {ppc}" + ("" if "ppc" in t else " (from the bodies)"),
+               f"ppc in {powers}")
+    kw["ppc"] = ppc
+    kw["seed"] = c.opt(t, "seed", 0, lambda x: c.integer(f"{p}.seed", x, _R(0, _SEED_MAX), "seed"))
+    start = c.opt(t, "start", 0.0, lambda x: c.number(f"{p}.start", x, _NONNEG, "start"))
+    stop = c.opt(t, "stop", None, lambda x: c.number(f"{p}.stop", x, _NONNEG, "stop"))
+    if stop is not None and not stop > start:
+        c.fail(f"{p}.stop", f"{_fmt(stop)} is not after start = {_fmt(start)}",
+               f"stop > start (s), or leave stop out (never stops)")
+    kw.update(start=start, stop=stop)
+    kw["set_velocity"] = c.opt(t, "set_velocity", mode == "fill", lambda x: c.boolean(f"{p}.set_velocity", x))
+    e = Emitter(**kw)
+    # the region must hold sub-lattice points (as for bodies)
+    probe = Body(shape=shape, material=mat, min=e.min, max=e.max, center=e.center, radius=e.radius, ppc=ppc)
+    vol, count = _volume_and_count(dim, probe, domain.dx)
+    h = domain.dx / k
+    if not count >= 1.0 or (shape == "box" and any(e.max[a] - e.min[a] < h for a in range(dim))) or (
+            shape == "sphere" and not e.radius > 0.5 * math.sqrt(dim) * h):
+        c.fail(p, f"is smaller than its particle spacing dx / ppc^(1/{dim}) = {h:.3g} m, so it would emit nothing",
+               f"a region at least {h:.3g} m across on every axis (or a higher resolution or ppc)")
+    return e
+
+
+def _emitters(c: _Checker, v: Any, domain: Domain, materials, solver: str, bodies) -> Tuple[Emitter, ...]:
+    if not isinstance(v, (list, tuple)):
+        c.fail("emitters", f"expected an array of tables, got {_describe(v)}", "one [[emitters]] table per emitter")
+    if v and solver != "fluid":
+        c.fail("emitters", f"emitters are implemented for the fluid solver only, not solver = {solver!r}",
+               "solver = \"fluid\", or leave [[emitters]] out")
+    return tuple(_emitter(c, i, x, domain, materials, solver, bodies) for i, x in enumerate(v))
+
+
+def _sink(c: _Checker, i: int, v: Any, domain: Domain) -> Sink:
+    p = f"sinks[{i}]"
+    t = c.table(p, v, SINK_KEYS, "a [[sinks]] table")
+    shape = c.choice(f"{p}.shape", c.required(p, t, "shape", ", ".join(SHAPES)), SHAPES, "a sink shape")
+    c.only(p, t, SINK_SHAPE_KEYS[shape], f"a {shape} sink")
+    return Sink(shape=shape, **_region(c, p, t, shape, domain))
+
+
+def _sinks(c: _Checker, v: Any, domain: Domain, solver: str) -> Tuple[Sink, ...]:
+    if not isinstance(v, (list, tuple)):
+        c.fail("sinks", f"expected an array of tables, got {_describe(v)}", "one [[sinks]] table per sink")
+    if v and solver != "fluid":
+        c.fail("sinks", f"sinks are implemented for the fluid solver only, not solver = {solver!r}",
+               "solver = \"fluid\", or leave [[sinks]] out")
+    return tuple(_sink(c, i, x, domain) for i, x in enumerate(v))
+
+
 def _camera(c: _Checker, v: Any) -> Camera:
     p = "render.camera"
     if c.dim != 3:
@@ -835,6 +973,18 @@ def scene_from_dict(data: Any, source: str = "<memory>") -> Scene:
     render = c.opt(t, "render", RenderSettings(), lambda x: _render(c, x))
     output = c.opt(t, "output", Output(), lambda x: _output(c, x))
     pressure = c.opt(t, "pressure", Pressure(), lambda x: _pressure(c, x))
+    emitters = c.opt(t, "emitters", (), lambda x: _emitters(c, x, domain, materials, solver, bodies))
+    sinks = c.opt(t, "sinks", (), lambda x: _sinks(c, x, domain, solver))
+    max_particles = None
+    if "max_particles" in t:
+        if not emitters:
+            c.fail("max_particles", "only used with [[emitters]] (without them the particle count never grows)",
+                   "leave max_particles out, or declare an [[emitters]] table")
+        max_particles = c.integer("max_particles", t["max_particles"], _R(1, 2 ** 31 - 1), "max_particles")
+        est = sum(_volume_and_count(dim, b, domain.dx)[1] for b in bodies)
+        if max_particles < est:
+            c.fail("max_particles", f"{max_particles} is below the about {est:.0f} particles the bodies start with",
+                   f"max_particles >= {math.ceil(est)} (or leave it out for the default capacity)")
 
     if solver == "fluid":
         by_name = {m.name: m for m in materials}
@@ -847,7 +997,8 @@ def scene_from_dict(data: Any, source: str = "<memory>") -> Scene:
 
     scene = Scene(name=name, solver=solver, dim=dim, domain=domain, gravity=gravity, materials=materials,
                   bodies=bodies, colliders=colliders, transfer=transfer, time=time, render=render,
-                  output=output, pressure=pressure, description=description, source=source)
+                  output=output, pressure=pressure, emitters=emitters, sinks=sinks,
+                  max_particles=max_particles, description=description, source=source)
     return _check_dt(c, scene)
 
 
@@ -985,6 +1136,8 @@ def scene_to_toml(scene: Scene) -> str:
     kv("solver", scene.solver)
     kv("dim", scene.dim)
     kv("gravity", tuple(scene.gravity))
+    if scene.max_particles is not None:
+        kv("max_particles", int(scene.max_particles))
 
     d = scene.domain
     header("[domain]")
@@ -1044,6 +1197,39 @@ def scene_to_toml(scene: Scene) -> str:
         for key in COLLIDER_TYPE_KEYS[col.type][3:]:
             value = getattr(col, key)
             kv(key, float(value) if key == "radius" else tuple(value))
+
+    for e in scene.emitters:
+        header("[[emitters]]")
+        kv("shape", e.shape)
+        kv("material", e.material)
+        if e.shape == "box":
+            kv("min", tuple(e.min))
+            kv("max", tuple(e.max))
+        else:
+            kv("center", tuple(e.center))
+            kv("radius", float(e.radius))
+        kv("velocity", tuple(e.velocity))
+        kv("mode", e.mode)
+        if e.rate is not None:
+            kv("rate", float(e.rate))
+        if e.flow is not None:
+            kv("flow", float(e.flow))
+        kv("ppc", e.ppc)
+        kv("seed", e.seed)
+        kv("start", float(e.start))
+        if e.stop is not None:
+            kv("stop", float(e.stop))
+        kv("set_velocity", bool(e.set_velocity))
+
+    for sk in scene.sinks:
+        header("[[sinks]]")
+        kv("shape", sk.shape)
+        if sk.shape == "box":
+            kv("min", tuple(sk.min))
+            kv("max", tuple(sk.max))
+        else:
+            kv("center", tuple(sk.center))
+            kv("radius", float(sk.radius))
 
     r = scene.render
     header("[render]")

@@ -20,6 +20,7 @@ SHAPES = ("box", "sphere")
 COLLIDER_TYPES = ("plane", "box", "sphere")
 VELOCITY_FIELDS = ("none", "taylor_green")
 PRESSURE_SOLVERS = ("jacobi", "cg", "mgpcg")
+EMITTER_MODES = ("fill", "rate")
 COLOR_BY = ("material", "speed")
 PRECISIONS = ("f32", "f64")
 VIDEO_FORMATS = ("mp4", "gif", "none")
@@ -151,6 +152,47 @@ class Collider:
 
 
 @dataclass(frozen=True)
+class Emitter:
+    """A source region that injects particles (fluid solver only).
+
+    box: ``min``/``max``; sphere (a disk in 2D): ``center``/``radius``.  New
+    particles sit on the region's jittered sub-lattice (``ppc`` points per cell,
+    ``ppc = k^dim``), one per empty sub-cell, with ``velocity`` and zero affine C.
+    ``mode``: 'fill' keeps the region full (the flow follows from how fast it
+    empties); 'rate' adds at most ``rate`` particles per second (or a volume
+    ``flow`` in m^dim/s, which the solver turns into ``flow ppc / dx^dim`` particles
+    per second at the run's dx).
+    ``set_velocity``: particles already inside the region take ``velocity``
+    too while the emitter is on (a nozzle).  Active for ``start <= t < stop``.
+    """
+    shape: str
+    material: str
+    min: Optional[Vec] = None
+    max: Optional[Vec] = None
+    center: Optional[Vec] = None
+    radius: Optional[float] = None
+    velocity: Optional[Vec] = None
+    mode: str = "fill"             # fill | rate
+    rate: Optional[float] = None   # particles per second (mode = rate)
+    flow: Optional[float] = None   # volume per second, m^dim/s, as written in the file (mode = rate)
+    ppc: int = 4                   # particles per cell (k^dim)
+    seed: int = 0                  # jitter of the sub-lattice
+    start: float = 0.0             # s
+    stop: Optional[float] = None   # s; None = never
+    set_velocity: bool = True
+
+
+@dataclass(frozen=True)
+class Sink:
+    """A region where particles are deleted (fluid solver only): box or sphere."""
+    shape: str
+    min: Optional[Vec] = None
+    max: Optional[Vec] = None
+    center: Optional[Vec] = None
+    radius: Optional[float] = None
+
+
+@dataclass(frozen=True)
 class Pressure:
     """Pressure projection of the fluid solver."""
     kind: str = "mgpcg"            # jacobi | cg | mgpcg
@@ -201,6 +243,9 @@ class Scene:
     render: RenderSettings = field(default_factory=RenderSettings)
     output: Output = field(default_factory=Output)
     pressure: Pressure = field(default_factory=Pressure)
+    emitters: Tuple[Emitter, ...] = ()
+    sinks: Tuple[Sink, ...] = ()
+    max_particles: Optional[int] = None   # particle capacity with emitters; None = the default rule
     description: str = ""
     source: str = "<memory>"       # the file it came from, for messages
 
