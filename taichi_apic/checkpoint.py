@@ -11,7 +11,9 @@ Layout (``DIR`` is the run's output folder)::
 Each file is a NumPy ``.npz`` (uncompressed) holding
 
 * ``state/<name>``: every field of ``state_fields(solver)``, bit for bit, in storage
-  order: particles (x, v, C, m, mat, F, J, Jp as the scene has them), the max speed
+  order: particles (x, v, C, m, mat, F, J, Jp as the scene has them; with emitters or
+  sinks the whole allocated fields plus ``n_active``, the emitted / removed tallies, the
+  emitted energy and rate emitters' carried fraction), the max speed
   the next dt comes from, the grid velocity, and for the binned CPU P2G the rows the
   particles were sorted into and the slab bounds;
 * ``meta``: JSON text: format version, frame, time, substep counter, last dt, the
@@ -68,6 +70,9 @@ def state_fields(solver) -> Dict[str, object]:
     layout = getattr(solver, "layout", None)
     for i, g in enumerate(getattr(layout, "groups", [])):
         out[f"grid{i}_v"] = g.v
+    # emitters / sinks: the live count, the tallies, rate emitters' carried fraction
+    if hasattr(solver, "extra_state_fields"):
+        out.update(solver.extra_state_fields())
     return out
 
 
@@ -288,10 +293,14 @@ class Checkpointer:
 
     def meta(self, sim, snap: Snapshot) -> dict:
         s = sim.solver
-        return {"format": FORMAT, "clock": snap.clock, "scene_source": self.scene.source,
+        meta = {"format": FORMAT, "clock": snap.clock, "scene_source": self.scene.source,
                 "scene_name": self.scene.name, "arch": self.scene.output.arch, "precision": sim.precision,
                 "threads": self.threads, "p2g_mode": getattr(s, "p2g_mode", "atomic"),
                 "n_particles": int(s.n), "rng": rng_state(s), **snap.extra}
+        if hasattr(s, "n_active") and s.n_active is not None:
+            # the snapshot's live count (the solver's may have moved on since)
+            meta["n_active"] = int(snap.copies["n_active"][None])
+        return meta
 
     def save(self, sim, snap: Snapshot) -> str:
         """Write the snapshot (unless that frame's checkpoint exists already); prune old ones."""

@@ -116,6 +116,11 @@ def cmd_check(args) -> int:
           f"(dx = {d.dx:.4g} m), {d.boundary} walls")
     print(f"bodies   {len(scene.bodies)} ({len(seeded.x)} particles); materials: "
           + ", ".join(f"{m.name} ({m.model})" for m in scene.materials))
+    if scene.emitters or scene.sinks:
+        cap = effects.particle_capacity(scene, len(seeded.x))
+        rule = "max_particles" if scene.max_particles is not None else \
+            "1.25 x ppc x interior cells" if scene.emitters else "nothing is emitted"
+        print(f"sources  {len(scene.emitters)} emitter(s), {len(scene.sinks)} sink(s); capacity {cap} particles ({rule})")
     print(plan.describe())
     print(f"frames   {scene.time.frames} at {scene.time.fps:g} fps ({scene.time.frames / scene.time.fps:g} s)")
     return 0
@@ -262,14 +267,15 @@ def cmd_run(args) -> int:
             raise UsageError(f"--resume: {e}")
         ckpt_mod.clean_after(out, ck.frame)
     if not args.quiet:
-        print(f"{scene.name}: {sim.n_particles} particles, {' x '.join(map(str, scene.domain.cells))} cells, "
+        cap = f" (capacity {sim.capacity})" if sim.capacity != sim.n_particles else ""
+        print(f"{scene.name}: {sim.n_particles} particles{cap}, {' x '.join(map(str, scene.domain.cells))} cells, "
               f"{sim.plan.transfer_label()}, {scene.output.precision} on {scene.output.arch}")
         print(sim.plan.describe())
         if ck is not None:
             print(f"resuming {out} from frame {ck.frame} ({ck.path})")
         for n in notes:
             print(f"note: {n}")
-    renderer = FrameRenderer(scene, sim.n_particles)
+    renderer = FrameRenderer(scene, sim.capacity)
     if ck is not None:
         renderer.vmax = ck.meta.get("render_vmax", renderer.vmax)
     writer = FrameWriter(out, video=scene.output.video, fps=scene.time.fps, name=scene.name,

@@ -186,7 +186,7 @@ def run_variant(name, label, scene, out, quiet):
     from taichi_apic.validation import DamBreak
     os.makedirs(os.path.join(out, "frames"), exist_ok=True)
     sim = Simulation(scene)
-    renderer = FrameRenderer(scene, sim.n_particles)
+    renderer = FrameRenderer(scene, sim.capacity)
     dam = DamBreak.of(scene)
     rows = []
     wall = 0.0

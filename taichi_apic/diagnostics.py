@@ -18,8 +18,11 @@ COLUMNS = ["frame", "time", "dt", "substeps", "mass", "momentum_x", "momentum_y"
            "angular_momentum", "kinetic_energy", "elastic_energy", "potential_energy",
            "max_speed", "cfl", "nonfinite", "wall_s",
            # fluid solver only (empty for MPM): the last pressure solve of the frame
-           "pressure_iters", "pressure_residual", "pressure_seconds", "max_divergence"]
+           "pressure_iters", "pressure_residual", "pressure_seconds", "max_divergence",
+           # live particles; emitted, removed (sinks) and not emitted (capacity full) since frame 0
+           "n_particles", "emitted", "removed", "not_emitted"]
 FLUID_COLUMNS = ("pressure_iters", "pressure_residual", "pressure_seconds", "max_divergence")
+COUNT_COLUMNS = ("n_particles", "emitted", "removed", "not_emitted")
 
 
 @ti.data_oriented
@@ -41,6 +44,8 @@ class Diagnostics:
         self.vmax = ti.field(ti.f64, ())
         self.bad = ti.field(ti.i32, ())
         self.has_energy = hasattr(solver, "elastic_energy_density")
+        # a solver with emitters / sinks: only its first n_active particles are live
+        self.dynamic = getattr(solver, "n_active", None) is not None
 
     @ti.kernel
     def reduce(self):
@@ -53,33 +58,42 @@ class Diagnostics:
         self.PE[None] = 0
         self.vmax[None] = 0
         self.bad[None] = 0
+        if ti.static(self.dynamic):
+            for p in range(s.n_active[None]):
+                self.add_particle(p)
+        else:
+            for p in s.x:
+                self.add_particle(p)
+
+    @ti.func
+    def add_particle(self, p):
+        s = self.s
         g = ti.Vector([ti.f64(c) for c in ti.static(s.gravity)])
-        for p in s.x:
-            m = ti.cast(s.m[p], ti.f64)
-            x = s.x[p].cast(ti.f64)
-            v = s.v[p].cast(ti.f64)
-            self.mass[None] += m
-            self.P[None] += m * v
-            self.KE[None] += 0.5 * m * v.norm_sqr()
-            self.PE[None] += -m * g.dot(x)
-            ti.atomic_max(self.vmax[None], v.norm())
-            B = s.C[p].cast(ti.f64) * ti.f64(self.D)
-            if ti.static(self.dim == 2):
-                Lp = m * (x[0] * v[1] - x[1] * v[0])
-                if ti.static(self.affine):
-                    Lp += m * (B[1, 0] - B[0, 1])
-                self.L[None][0] += Lp
-            else:
-                Lp = m * x.cross(v)
-                if ti.static(self.affine):
-                    Lp += m * ti.Vector([B[2, 1] - B[1, 2], B[0, 2] - B[2, 0], B[1, 0] - B[0, 1]])
-                self.L[None] += Lp
-            if ti.static(self.has_energy):
-                self.EE[None] += ti.cast(s.elastic_energy_density(p), ti.f64)
-            # non-finite particle state: x, v or C holds a NaN or inf
-            q = x.norm_sqr() + v.norm_sqr() + B.norm_sqr()
-            if not (q < ti.math.inf):
-                self.bad[None] += 1
+        m = ti.cast(s.m[p], ti.f64)
+        x = s.x[p].cast(ti.f64)
+        v = s.v[p].cast(ti.f64)
+        self.mass[None] += m
+        self.P[None] += m * v
+        self.KE[None] += 0.5 * m * v.norm_sqr()
+        self.PE[None] += -m * g.dot(x)
+        ti.atomic_max(self.vmax[None], v.norm())
+        B = s.C[p].cast(ti.f64) * ti.f64(self.D)
+        if ti.static(self.dim == 2):
+            Lp = m * (x[0] * v[1] - x[1] * v[0])
+            if ti.static(self.affine):
+                Lp += m * (B[1, 0] - B[0, 1])
+            self.L[None][0] += Lp
+        else:
+            Lp = m * x.cross(v)
+            if ti.static(self.affine):
+                Lp += m * ti.Vector([B[2, 1] - B[1, 2], B[0, 2] - B[2, 0], B[1, 0] - B[0, 1]])
+            self.L[None] += Lp
+        if ti.static(self.has_energy):
+            self.EE[None] += ti.cast(s.elastic_energy_density(p), ti.f64)
+        # non-finite particle state: x, v or C holds a NaN or inf
+        q = x.norm_sqr() + v.norm_sqr() + B.norm_sqr()
+        if not (q < ti.math.inf):
+            self.bad[None] += 1
 
     def row(self, frame, time, dt, substeps, wall_s):
         self.reduce()
@@ -98,7 +112,13 @@ class Diagnostics:
 
     def fluid_columns(self):
         extra = self.s.extra_diagnostics() if hasattr(self.s, "extra_diagnostics") else {}
-        return {k: extra.get(k, "") for k in FLUID_COLUMNS}
+        out = {k: extra.get(k, "") for k in FLUID_COLUMNS}
+        counts = {"n_particles": self.s.n, "emitted": 0, "removed": 0, "not_emitted": 0}
+        counts.update({k: extra[k] for k in COUNT_COLUMNS if k in extra})
+        out.update(counts)
+        # not a CSV column: the energy emitters added since frame 0 (the guard discounts it)
+        out["emitted_energy"] = float(extra.get("emitted_energy", 0.0))
+        return out
 
     def angular_momentum_vector(self):
         self.reduce()

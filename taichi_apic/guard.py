@@ -22,6 +22,9 @@ read.  Three checks:
                  walls and colliders only take energy away, so a passive scene
                  cannot gain energy; a rise of a quarter of all it has in one
                  frame is a blow-up under way, long before it turns into NaN.
+                 Emitters add energy on purpose: the energy they put in during the
+                 frame (the row's ``emitted_energy``, cumulative) is subtracted
+                 from the rise first, and counts as energy the scene has to spend.
 
 The same scan gives the worst particle (the first non-finite one, the one
 farthest outside, or the fastest one for an energy jump), its material, and
@@ -73,7 +76,8 @@ class ParticleScan:
     def __init__(self, solver):
         self.s = solver
         self.dim = solver.dim
-        self.n = solver.n
+        self.n = solver.n               # allocated particles: also the "none found" index
+        self.dynamic = getattr(solver, "n_active", None) is not None
         self.size = tuple(float(c) for c in solver.size)
         self.fields = float_fields(solver)
         # per field: the element shape, () scalar, (n,) vector, (n, m) matrix, and dtype
@@ -138,6 +142,14 @@ class ParticleScan:
             r = self.s.is_solid(p)
         return r
 
+    @ti.func
+    def live(self):
+        """Live particles: the first n_active with emitters / sinks, else all of them."""
+        n = self.n
+        if ti.static(self.dynamic):
+            n = self.s.n_active[None]
+        return n
+
     @ti.kernel
     def scan(self):
         self.n_bad[None] = 0
@@ -151,7 +163,7 @@ class ParticleScan:
         self.Jw[None] = ti.Vector([ti.math.inf, -ti.math.inf], ti.f64)
         self.n_solid[None] = 0
         self.n_water[None] = 0
-        for p in range(self.n):
+        for p in range(self.live()):
             if self.particle_nonfinite(p):
                 self.n_bad[None] += 1
                 ti.atomic_min(self.first_bad[None], p)
@@ -179,7 +191,7 @@ class ParticleScan:
                         ti.atomic_max(self.Jw[None][1], J)
                         self.n_water[None] += 1
         # second pass: the lowest index that attains each extreme (deterministic)
-        for p in range(self.n):
+        for p in range(self.live()):
             if not self.particle_nonfinite(p):
                 if self.out_max[None] > 0:
                     if self.outside_by(p) == self.out_max[None]:
@@ -261,6 +273,7 @@ class Guard:
         self.fps = float(sc.time.fps)
         self.E0 = None
         self.E_prev = None
+        self.injected_prev = 0.0        # emitters' cumulative energy at the last checked frame
         self.max_growth = 0.0           # max (E - E0) / A0 so far
         self.max_jump = 0.0             # max one-frame rise / scale so far
         self.detF = [math.inf, -math.inf]
@@ -286,12 +299,14 @@ class Guard:
 
     def state(self) -> dict:
         return {"E0": self.E0, "E_prev": self.E_prev, "max_growth": self.max_growth,
-                "max_jump": self.max_jump, "detF": list(self.detF), "Jw": list(self.Jw)}
+                "max_jump": self.max_jump, "detF": list(self.detF), "Jw": list(self.Jw),
+                "injected_prev": self.injected_prev}
 
     def load_state(self, st: dict):
         self.E0, self.E_prev = st["E0"], st["E_prev"]
         self.max_growth, self.max_jump = st["max_growth"], st["max_jump"]
         self.detF, self.Jw = list(st["detF"]), list(st["Jw"])
+        self.injected_prev = float(st.get("injected_prev", 0.0))
 
     # -- the check ------------------------------------------------------------
     def check(self, row) -> Optional[GuardFailure]:
@@ -316,19 +331,24 @@ class Guard:
                       f"(max|v| = {st['max_speed']:.3g} m/s), so the frame could not be finished")
             return self._fail("dt", row, st, detail, st["fastest"])
         E = self.total_energy(row)
+        injected = float(row.get("emitted_energy", 0.0) or 0.0)
         if self.E0 is None:
             self.E0 = E
         A0 = self.scale(row, self.E0)
         if self.E_prev is not None:
-            ref = max(A0, self.scale(row, self.E_prev))
-            jump = (E - self.E_prev) / ref
+            added = injected - self.injected_prev        # what emitters put in this frame
+            # emitters' power is energy the scene has to spend too
+            ref = max(A0, self.scale(row, self.E_prev), added)
+            jump = (E - self.E_prev - added) / ref
             if self.energy_jump > 0 and jump > self.energy_jump:
-                detail = (f"total energy rose by {E - self.E_prev:.3g} J in one frame, {jump:.2f} times the "
-                          f"{ref:.3g} J the scene has to spend (limit {self.energy_jump:g})")
+                by = f" beyond the {added:.3g} J the emitters added" if added else ""
+                detail = (f"total energy rose by {E - self.E_prev - added:.3g} J in one frame{by}, {jump:.2f} "
+                          f"times the {ref:.3g} J the scene has to spend (limit {self.energy_jump:g})")
                 return self._fail("energy", row, st, detail, st["fastest"])
             self.max_jump = max(self.max_jump, jump)
-        self.max_growth = max(self.max_growth, (E - self.E0) / A0)
+        self.max_growth = max(self.max_growth, (E - self.E0 - injected) / A0)
         self.E_prev = E
+        self.injected_prev = injected
         self.good_speed = st["max_speed"]
         if st["detF_min"] is not None:
             self.detF = [min(self.detF[0], st["detF_min"]), max(self.detF[1], st["detF_max"])]
@@ -343,7 +363,8 @@ class Guard:
     # -- the message ------------------------------------------------------------
     def worst_particle(self, idx: int) -> dict:
         s = self.sim.solver
-        if not 0 <= idx < s.n:
+        live = s.active_count() if hasattr(s, "active_count") else s.n
+        if not 0 <= idx < live:
             return {}
         import numpy as np
         x = [float(c) for c in np.asarray(s.x[idx].to_numpy(), float)]

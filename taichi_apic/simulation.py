@@ -8,6 +8,7 @@ not divide the frame is shortened to ``frame_dt / ceil(frame_dt / dt)``.
 from __future__ import annotations
 
 import math
+import sys
 import time as _time
 
 import taichi as ti
@@ -33,6 +34,8 @@ class Simulation:
         else:
             from taichi_apic.solvers.fluid import FluidSolver
             self.solver = FluidSolver(scene, self.plan, self.seeded, self.precision, p2g_mode)
+        if hasattr(self.solver, "clock"):
+            self.solver.clock = lambda: self.t       # emitters switch on and off with the sim's time
         self.diag = Diagnostics(self.solver, affine=self.solver.transfer.affine, D=self.solver.transfer.D)
         self.calls = self.solver.stage_calls(fused=fused)
         self.frame = 0
@@ -49,6 +52,13 @@ class Simulation:
 
     @property
     def n_particles(self) -> int:
+        """Live particles now (emitters add, sinks remove)."""
+        s = self.solver
+        return s.active_count() if hasattr(s, "active_count") else s.n
+
+    @property
+    def capacity(self) -> int:
+        """Particles allocated (what a renderer must be able to draw)."""
         return self.solver.n
 
     def substep(self, dt: float):
@@ -102,6 +112,10 @@ class Simulation:
         self.steps += steps
         self.frame_min_dt = dt_min if steps else 0.0
         self.min_dt = min(self.min_dt, dt_min)
+        warn = getattr(self.solver, "capacity_warning", None)
+        msg = warn() if warn is not None else None
+        if msg:
+            print(msg, file=sys.stderr)
         return steps, dt
 
     # -- checkpoint support: the host-side part of the state (the device part is

@@ -27,6 +27,32 @@ C_p is the APIC affine vector c_ap of component a.  One substep::
                  particles are pushed out of colliders (to SDF >= margin) and clamped
                  into the interior of the wall band
 
+Emitters and sinks (only when the scene declares them: otherwise neither the stages nor
+their fields exist, and the particle loops run over the whole, fixed particle field)::
+
+    emit         (first, at the substep's start time t) every emitter on at t: particles
+                 inside a ``set_velocity`` region take its velocity (C = 0); then one
+                 serial pass over the region's fixed sub-lattice (``ppc = k^dim`` points
+                 per cell, jittered once at set-up, lattice points in solids left out)
+                 appends a particle (emitter velocity, C = 0, mass rho dx^dim / ppc) at
+                 each point whose sub-cell (edge dx / k) holds no particle: 'fill' mode
+                 keeps the region full, 'rate' mode stops after floor(acc + rate dt)
+                 (the fraction carries over; what finds no room is dropped, not owed)
+    sink         (last) particles inside a sink are deleted by a stable in-place
+                 compaction: one parallel pass finds the first one, one serial pass moves
+                 every survivor after it down, so the order is kept and CPU runs stay
+                 bit-reproducible
+
+Fields are allocated to a capacity (``effects.particle_capacity``: ``max_particles``
+or the tank's interior at the densest ppc, 1.25 x) and ``n_active`` (a Taichi scalar)
+counts the live particles at the front; every particle loop runs over those.  Emission
+past the capacity is refused, counted (``not_emitted``) and warned about once.  The
+energy emitters add (new particles' m (|v|^2 / 2 - g.x), the kinetic energy
+``set_velocity`` gives, and a nozzle's pump work rho dx^dim q u_n on each inflow face) is
+summed in ``emitted_energy``, which the guard subtracts.
+FLIP stays consistent without extra state: u_old is formed from the same P2G the new
+particles take part in.
+
 Why q and not p.  The pressure update ``u_f -= dt/(rho dx) (p_R - p_L)`` changes the
 undivided divergence of a fluid cell by ``-dt/(rho dx) (A p)_i``; with
 ``q = dt p / (rho dx)`` the system is ``A q = -sum_a du_a`` (m/s), which does not
@@ -49,7 +75,7 @@ Coulomb friction of colliders is not modelled by the fluid.
 
 Pressure solver.  ``scene.pressure`` (optional; kind "mgpcg", tol 1e-5,
 max_iters 500, jacobi_iters None, volume_correction 20 1/s) picks the
-``PressureSolver``.  Emitters and sinks are not in the scene schema yet.
+``PressureSolver``.
 
 Volume drift.  Cell marking keeps the fluid *cells* incompressible, not the
 particles: FLIP/APIC particles bunch up and leave holes (an empty cell inside
@@ -70,7 +96,10 @@ import math
 
 import taichi as ti
 
+from types import SimpleNamespace
+
 from taichi_apic.boundary import Collider
+from taichi_apic.effects import emitter_rate, particle_capacity
 from taichi_apic.grid import GridLayout
 from taichi_apic.runtime import real as real_of
 from taichi_apic.solvers.pressure import AIR, FLUID, SOLID, PressureSolver
@@ -128,6 +157,17 @@ def taylor_green_velocity(x, size, k=1):
     return u
 
 
+@ti.func
+def hash_u32(x):
+    """A 32-bit integer mix (Wang / Jenkins style): well spread bits from consecutive keys."""
+    x ^= x >> ti.u32(16)
+    x *= ti.u32(0x7FEB352D)
+    x ^= x >> ti.u32(15)
+    x *= ti.u32(0x846CA68B)
+    x ^= x >> ti.u32(16)
+    return x
+
+
 @ti.data_oriented
 class FluidSolver:
     def __init__(self, scene, plan, seeded, precision="f32", p2g_mode="atomic"):
@@ -140,12 +180,25 @@ class FluidSolver:
         self.dx = scene.domain.dx
         self.inv_dx = 1.0 / self.dx
         self.size = tuple(scene.domain.size)
-        self.n = n = len(seeded.x)
+        self.n_init = n0 = len(seeded.x)
+        self.emitters = tuple(getattr(scene, "emitters", ()) or ())
+        # sink regions in the form in_region reads (lo / hi for boxes)
+        self.sinks = tuple(SimpleNamespace(shape=k.shape, lo=tuple(k.min or ()), hi=tuple(k.max or ()),
+                                           center=tuple(k.center or ()), radius=float(k.radius or 0.0))
+                           for k in (getattr(scene, "sinks", ()) or ()))
+        # a variable particle count only where the scene declares emitters or sinks
+        self.dynamic = bool(self.emitters or self.sinks)
+        self.n = n = particle_capacity(scene, n0)       # allocated particles (the capacity)
+        if n0 > n:
+            from taichi_apic.scene.loader import SceneError
+            raise SceneError(scene.source, "max_particles", f"{n} is below the {n0} particles the bodies start with",
+                             f"max_particles >= {n0} (or leave it out for the default capacity)")
         # P2G into faces always uses float atomics (no binned/coloured path for MAC yet)
         self.p2g_mode = "atomic"
 
         # -- material: one density (water only, checked by the loader) ------------
-        used = sorted(set(int(k) for k in seeded.material))
+        used = sorted(set(int(k) for k in seeded.material)
+                      | {scene.material_index(e.material) for e in self.emitters})
         self.mat_ids = used
         mats = [scene.materials[k] for k in used]
         self.rho = float(mats[0].density)
@@ -160,6 +213,14 @@ class FluidSolver:
         self.m = ti.field(real, n)
         self.mat = ti.field(ti.i32, n)
         self.vmax2 = ti.field(real, ())
+        self.n_active = ti.field(ti.i32, ()) if self.dynamic else None
+        # emitted, removed by sinks, refused for lack of capacity (cumulative since frame 0)
+        self.tally = ti.field(ti.i32, 3) if self.dynamic else None
+        self.emitted_energy = ti.field(ti.f64, ()) if self.dynamic else None   # J, cumulative
+        self.first_out = ti.field(ti.i32, ()) if self.sinks else None
+        self.clock = lambda: 0.0        # the simulation's time (Simulation binds it)
+        self.nozzles_on = True          # host mirror of em_on (any), so emit runs once after the last stop
+        self.capacity_warned = False
 
         # -- grid, stencil, transfer --------------------------------------------------
         self.scheme = scene.transfer.scheme
@@ -209,6 +270,10 @@ class FluidSolver:
         self.last_dt = 0.0
 
         self.init_solids()
+        self.em = self.build_emitters() if self.emitters else []
+        self.has_sources = any(e.set_velocity for e in self.em)
+        if self.em:
+            self.count_slots()
         self.load(seeded)
 
     # ------------------------------------------------------------------ set-up
@@ -216,18 +281,109 @@ class FluidSolver:
         import numpy as np
         f = np.float64 if self.precision == "f64" else np.float32
         lo, hi = self.x_lo, np.asarray(self.x_hi)
-        self.x.from_numpy(np.clip(np.asarray(s.x, float), lo, hi).astype(f))
-        self.v.from_numpy(np.asarray(s.v).astype(f))
-        self.m.from_numpy(np.asarray(s.mass).astype(f))
-        self.mat.from_numpy(np.asarray(s.material).astype(np.int32))
+        n0, n = len(s.x), self.n
+
+        def pad(a, dtype):
+            a = np.asarray(a).astype(dtype)
+            if n == n0:
+                return a
+            out = np.zeros((n,) + a.shape[1:], dtype)
+            out[:n0] = a
+            return out
+        self.x.from_numpy(pad(np.clip(np.asarray(s.x, float), lo, hi), f))
+        self.v.from_numpy(pad(s.v, f))
+        self.m.from_numpy(pad(s.mass, f))
+        self.mat.from_numpy(pad(s.material, np.int32))
         self.C.fill(0)
+        if self.dynamic:
+            self.n_active[None] = n0
+            self.tally.fill(0)
+            self.emitted_energy[None] = 0
+            if self.em:
+                self.emit_acc.fill(0)
         self.measure_speed()
+
+    def build_emitters(self):
+        """Each emitter's fixed sub-lattice (NumPy, like a body's seeding): ppc = k^dim points
+        per cell jittered inside their sub-cells, kept where the cell is not solid and inside
+        the particles' interior; 'rate' emitters take them in a shuffled (seeded) order so a
+        partial fill spreads over the region.  Returns one record per emitter for the kernels."""
+        import numpy as np
+        from taichi_apic.scene.loader import SceneError
+        from taichi_apic.scene.schema import Body
+        from taichi_apic.seeding import seed_body
+        dim, dx = self.dim, self.dx
+        static = self.static_type.to_numpy()
+        hi = np.asarray(self.x_hi)
+        pts_all, em = [], []
+        k0 = 0
+        for i, e in enumerate(self.emitters):
+            rng = np.random.default_rng(e.seed + 7919 * i + 104729)
+            body = Body(shape=e.shape, material=e.material, min=e.min, max=e.max, center=e.center,
+                        radius=e.radius, ppc=e.ppc, sampling="jitter")
+            pts, _vol = seed_body(body, dim, dx, rng)
+            cell = np.clip(np.floor(pts / dx).astype(int), 0, np.asarray(self.cells) - 1)
+            ok = (static[tuple(cell.T)] == AIR) & np.all(pts >= self.x_lo, axis=1) & np.all(pts <= hi, axis=1)
+            pts = pts[ok]
+            if len(pts) == 0:
+                raise SceneError(self.scene.source, f"emitters[{i}]",
+                                 "the region lies in the walls or colliders: no lattice point is free",
+                                 f"a region reaching inside the {self.wall}-cell wall band and off the colliders")
+            if e.mode == "rate":
+                pts = pts[rng.permutation(len(pts))]      # a partial fill spreads over the region
+            else:                                         # upstream points first (stable)
+                pts = pts[np.argsort(pts @ np.asarray(e.velocity, float), kind="stable")]
+            k = int(round(e.ppc ** (1.0 / dim)))
+            sub = np.floor(pts * (k / dx)).astype(int)
+            origin = sub.min(axis=0) - 1
+            shape = sub.max(axis=0) - origin + 2
+            cl = np.floor(pts / dx).astype(int)
+            corigin = cl.min(axis=0) - 1
+            cshape = cl.max(axis=0) - corigin + 2
+            pts_all.append(pts)
+            rate = emitter_rate(e, dx, dim)
+            em.append(SimpleNamespace(
+                index=i, k0=k0, k1=k0 + len(pts), inv_h=k / dx, origin=tuple(int(c) for c in origin),
+                occ=ti.field(ti.i32, tuple(int(c) for c in shape)),
+                corigin=tuple(int(c) for c in corigin),
+                tgt=ti.field(ti.i32, tuple(int(c) for c in cshape)), velocity=tuple(float(c) for c in e.velocity),
+                rate=rate, fill=rate is None, start=float(e.start), has_stop=e.stop is not None,
+                stop=float(e.stop) if e.stop is not None else 0.0, set_velocity=bool(e.set_velocity),
+                shape=e.shape, lo=tuple(e.min or ()), hi=tuple(e.max or ()), center=tuple(e.center or ()),
+                radius=float(e.radius or 0.0), mass=self.rho * dx ** dim / e.ppc,
+                mat=self.scene.material_index(e.material), slots=len(pts)))
+            k0 += len(pts)
+        f = np.float64 if self.precision == "f64" else np.float32
+        self.slot_x = ti.Vector.field(dim, self.real, k0)
+        self.slot_x.from_numpy(np.concatenate(pts_all).astype(f))
+        self.emit_acc = ti.field(ti.f64, len(em))     # 'rate' mode: the fraction of a particle owed
+        # nozzles ('set_velocity'): the non-solid cells whose centre lies in the region are an
+        # inflow boundary while the emitter is on (src_cell: emitter index or -1; em_on per emitter)
+        src = np.full(self.cells, -1, np.int32)
+        centres = np.stack(np.meshgrid(*[(np.arange(c) + 0.5) * dx for c in self.cells], indexing="ij"), -1)
+        for e in em:
+            if e.set_velocity:
+                if e.shape == "box":
+                    inside = np.all((centres >= np.asarray(e.lo)) & (centres < np.asarray(e.hi)), axis=-1)
+                else:
+                    inside = np.sum((centres - np.asarray(e.center)) ** 2, axis=-1) < e.radius ** 2
+                src[inside & (static == AIR) & (src < 0)] = e.index
+        self.src_cell = ti.field(ti.i32, self.cells)
+        self.src_cell.from_numpy(src)
+        self.em_on = ti.field(ti.i32, len(em))
+        self.em_count = ti.field(ti.i32, len(em))      # particles in the emitter's lattice cells
+        self.em_v = ti.Vector.field(dim, self.real, len(em))
+        self.em_v.from_numpy(np.array([e.velocity for e in em], dtype=f).reshape(len(em), dim))
+        return em
+
+    def emitter_on(self, t: float) -> bool:
+        return any(e.start <= t and (not e.has_stop or t < e.stop) for e in self.em)
 
     @ti.kernel
     def measure_speed(self):
         """vmax2 = max_p |v_p|^2 (for the first adaptive dt)."""
         self.vmax2[None] = 0
-        for p in self.x:
+        for p in range(self.live()):
             ti.atomic_max(self.vmax2[None], self.v[p].norm_sqr())
 
     @ti.kernel
@@ -250,6 +406,87 @@ class FluidSolver:
             self.static_type[I] = t
 
     # ------------------------------------------------------------------ helpers
+    @ti.func
+    def live(self):
+        """The number of live particles: the whole field, or n_active with emitters / sinks."""
+        n = self.n
+        if ti.static(self.dynamic):
+            n = self.n_active[None]
+        return n
+
+    @ti.func
+    def in_region(self, x, r: ti.template()):
+        """Is x inside region r (a box [lo, hi) or a sphere |x - c| < radius)?"""
+        inside = True
+        if ti.static(r.shape == "box"):
+            for d in ti.static(range(self.dim)):
+                if x[d] < self.real(r.lo[d]) or x[d] >= self.real(r.hi[d]):
+                    inside = False
+        else:
+            c = ti.Vector([self.real(a) for a in ti.static(r.center)])
+            inside = (x - c).norm_sqr() < self.real(r.radius * r.radius)
+        return inside
+
+    @ti.func
+    def source_at(self, J):
+        """Index of the active nozzle whose inflow boundary cell J is, else -1."""
+        k = -1
+        if self.inside(J, self.cells):
+            e = self.src_cell[J]
+            if e >= 0:
+                if self.em_on[e] != 0:
+                    k = e
+        return k
+
+    @ti.func
+    def in_sinks(self, x):
+        hit = False
+        for r in ti.static(self.sinks):
+            if self.in_region(x, r):
+                hit = True
+        return hit
+
+    @ti.func
+    def emitter_active(self, t, e: ti.template()):
+        on = t >= e.start
+        if ti.static(e.has_stop):
+            on = on and t < e.stop
+        return on
+
+    @ti.func
+    def sub_cell(self, x, e: ti.template()):
+        """x's sub-cell (edge dx / k) relative to emitter e's occupancy grid."""
+        return ti.floor(x * self.real(e.inv_h)).cast(ti.i32) - ti.Vector([o for o in ti.static(e.origin)], ti.i32)
+
+    @ti.func
+    def jitter(self, s, k, e: ti.template()):
+        """A fresh point in sub-cell s of emitter e: (s + origin + u) h with u uniform in [0, 1)^dim
+        from an integer hash of (lattice point k, particles emitted so far), so every refill
+        lands elsewhere in its sub-cell (no streaks) and a run repeats exactly (the tally is
+        checkpointed).  Boxes keep the point inside the region."""
+        key = ti.cast(k, ti.u32) * ti.u32(0x9E3779B1) ^ hash_u32(ti.cast(self.tally[0], ti.u32) + ti.u32(e.index))
+        x = ti.Vector.zero(self.real, self.dim)
+        for d in ti.static(range(self.dim)):
+            r = hash_u32(key + ti.u32(0x632BE5AB * (d + 1) % 4294967296))
+            u = ti.cast(r >> ti.u32(8), self.real) * self.real(1.0 / 16777216.0)
+            x[d] = (ti.cast(s[d] + e.origin[d], self.real) + u) * self.real(1.0 / e.inv_h)
+            if ti.static(e.shape == "box"):
+                x[d] = ti.min(ti.max(x[d], self.real(e.lo[d])), self.real(e.hi[d]) * self.real(1.0 - 1e-7))
+        return x
+
+    @ti.func
+    def emitter_cell(self, x, e: ti.template()):
+        """x's grid cell relative to emitter e's cell-count grid."""
+        return ti.floor(x * self.real(self.inv_dx)).cast(ti.i32) - ti.Vector([o for o in ti.static(e.corigin)], ti.i32)
+
+    @ti.func
+    def move_particle(self, p, j):
+        self.x[j] = self.x[p]
+        self.v[j] = self.v[p]
+        self.C[j] = self.C[p]
+        self.m[j] = self.m[p]
+        self.mat[j] = self.mat[p]
+
     @ti.func
     def solid_code(self, kind: ti.template()):
         t = SOLID
@@ -351,9 +588,12 @@ class FluidSolver:
             t = self.static_type[I]
             if t != AIR:
                 t = SOLID
+            if ti.static(self.has_sources):
+                if self.source_at(I) >= 0:
+                    t = SOLID               # an inflow boundary: Neumann, u_f = the nozzle velocity
             self.cell_type[I] = t
         hi = ti.Vector([c - 1 for c in ti.static(self.cells)])
-        for p in self.x:
+        for p in range(self.live()):
             I = ti.min(ti.max(ti.floor(self.x[p] * self.real(self.inv_dx)).cast(ti.i32), 0), hi)
             if self.cell_type[I] == AIR:
                 self.cell_type[I] = FLUID
@@ -372,7 +612,7 @@ class FluidSolver:
     def p2g_body(self):
         """(m u)_af += w_afp m_p (u_ap + c_ap . (x_af - x_p)), m_af += w_afp m_p (float atomics)."""
         G = ti.Matrix.zero(self.real, self.dim, self.dim)
-        for p in self.x:
+        for p in range(self.live()):
             self.transfer.p2g(self.x[p], self.m[p], self.v[p], self.C[p], G, False)
 
     @ti.func
@@ -395,7 +635,23 @@ class FluidSolver:
                 if ti.static(self.has_noslip):
                     if self.beside_noslip(I, a):
                         u = 0.0
+                if ti.static(self.has_sources):
+                    u = self.source_face(I, a, u)
                 f.v[I] = u
+
+    @ti.func
+    def source_face(self, I, a: ti.template(), u):
+        """A face beside an active nozzle cell (and no static solid) carries the nozzle's
+        velocity component a: the inflow boundary condition the projection sees."""
+        out = u
+        L = I - self.unit(a)
+        k = self.source_at(L)
+        kR = self.source_at(I)
+        if kR >= 0:
+            k = kR
+        if k >= 0 and self.static_at(L) == AIR and self.static_at(I) == AIR:
+            out = self.em_v[k][a]
+        return out
 
     @ti.func
     def viscosity_body(self, dt):
@@ -487,6 +743,23 @@ class FluidSolver:
                 if ti.static(self.kappa > 0.0):
                     D -= self.target[I]
                 ti.atomic_max(self.div_after[None], ti.abs(D) * self.real(self.inv_dx))
+                if ti.static(self.has_sources):
+                    self.add_pump_work(I)
+
+    @ti.func
+    def add_pump_work(self, I):
+        """The work a nozzle's inflow faces do on fluid cell I this step, p u_n dx^(dim-1) dt =
+        rho dx^dim q_I u_n (p = rho dx q / dt), into emitted_energy (the guard discounts it)."""
+        w = ti.cast(0.0, ti.f64)
+        for f in ti.static(self.chan):
+            a = ti.static(f.a)
+            if self.source_at(I - self.unit(a)) >= 0:           # inflow through the lower face
+                w += ti.cast(f.v[I], ti.f64)
+            if self.source_at(I + self.unit(a)) >= 0:           # inflow through the upper face
+                w -= ti.cast(f.v[I + self.unit(a)], ti.f64)
+        if w != 0.0:
+            ti.atomic_add(self.emitted_energy[None],
+                          ti.f64(self.rho * self.dx ** self.dim) * ti.cast(self.pressure.p[I], ti.f64) * w)
 
     @ti.func
     def extrapolate_start_body(self):
@@ -497,6 +770,9 @@ class FluidSolver:
                 lay = UNKNOWN
                 if self.type_at(I - self.unit(a)) == FLUID or self.type_at(I) == FLUID:
                     lay = 0
+                if ti.static(self.has_sources):
+                    if self.source_at(I - self.unit(a)) >= 0 or self.source_at(I) >= 0:
+                        lay = 0             # the nozzle's boundary velocity (set in grid_update)
                 f.layer[I] = lay
 
     @ti.func
@@ -543,7 +819,7 @@ class FluidSolver:
     def g2p_body(self):
         """u_p, C_p from the transfer (PIC / FLIP blend / APIC / RPIC); vmax2 = max |u_p|^2."""
         self.vmax2[None] = 0
-        for p in self.x:
+        for p in range(self.live()):
             v_new, C_new, _grad = self.transfer.g2p(self.x[p], self.v[p])
             self.v[p] = v_new
             self.C[p] = C_new
@@ -552,7 +828,7 @@ class FluidSolver:
     @ti.func
     def advect_body(self, dt):
         """x <- x + dt u(x + dt/2 u(x)) (u: grid velocity); out of colliders, into the interior."""
-        for p in self.x:
+        for p in range(self.live()):
             x0 = self.x[p]
             u0 = self.v[p]                  # PIC / APIC / RPIC: the gathered grid velocity
             if ti.static(self.flip):
@@ -579,7 +855,112 @@ class FluidSolver:
             self.x[p] = x1
             self.v[p] = v
 
+    @ti.func
+    def emit_body(self, t, dt):
+        """Nozzles hold their velocity; every emitter on at t appends particles (v_e, C = 0) at
+        its lattice points whose sub-cell is empty, while the point's cell holds fewer particles
+        than the lattice gives it ('rate': at most floor(acc + rate dt)).  The appends run on one
+        thread in a fixed order, so runs are deterministic."""
+        g = ti.Vector([ti.f64(c) for c in ti.static(self.gravity)])
+        for e in ti.static(self.em):
+            for I in ti.grouped(e.occ):
+                e.occ[I] = 0
+        for _ in range(1):
+            for e in ti.static(self.em):
+                on = 0
+                if self.emitter_active(t, e):
+                    on = 1
+                self.em_on[e.index] = on
+                self.em_count[e.index] = 0
+        for p in range(self.n_active[None]):
+            x = self.x[p]
+            for e in ti.static(self.em):
+                s = self.sub_cell(x, e)
+                if self.inside(s, e.occ.shape):
+                    e.occ[s] = 1
+                c = self.emitter_cell(x, e)
+                if self.inside(c, e.tgt.shape):
+                    if e.tgt[c] > 0:
+                        ti.atomic_add(self.em_count[e.index], 1)
+                if ti.static(e.set_velocity):
+                    if self.emitter_active(t, e) and self.in_region(x, e):
+                        ve = ti.Vector([self.real(q) for q in ti.static(e.velocity)])
+                        dE = 0.5 * ti.cast(self.m[p], ti.f64) * (ve.cast(ti.f64).norm_sqr()
+                                                                 - self.v[p].cast(ti.f64).norm_sqr())
+                        ti.atomic_add(self.emitted_energy[None], dE)
+                        self.v[p] = ve
+                        self.C[p] = ti.Matrix.zero(self.real, self.dim, self.dim)
+        for _ in range(1):              # one thread: the appends keep a fixed order
+            for e in ti.static(self.em):
+                if self.emitter_active(t, e):
+                    # 'fill': what left the region's cells since the last step (their lattice points
+                    # minus the particles in them); 'rate': floor(acc + rate dt), capped the same way
+                    budget = e.slots - self.em_count[e.index]
+                    frac = ti.cast(0.0, ti.f64)
+                    if ti.static(not e.fill):
+                        acc = self.emit_acc[e.index] + ti.f64(e.rate) * dt
+                        budget = ti.min(budget, ti.cast(ti.floor(acc), ti.i32))
+                        frac = acc - ti.floor(acc)
+                    ve = ti.Vector([self.real(q) for q in ti.static(e.velocity)])
+                    mass = self.real(e.mass)
+                    for k in range(e.k0, e.k1):
+                        if budget > 0:
+                            s = self.sub_cell(self.slot_x[k], e)
+                            if e.occ[s] == 0:
+                                xs = self.jitter(s, k, e)
+                                n = self.n_active[None]
+                                if n < self.n:
+                                    self.x[n] = xs
+                                    self.v[n] = ve
+                                    self.C[n] = ti.Matrix.zero(self.real, self.dim, self.dim)
+                                    self.m[n] = mass
+                                    self.mat[n] = e.mat
+                                    self.n_active[None] = n + 1
+                                    e.occ[s] = 1
+                                    budget -= 1
+                                    self.tally[0] += 1
+                                    self.emitted_energy[None] += ti.f64(e.mass) * (
+                                        0.5 * ve.cast(ti.f64).norm_sqr() - g.dot(xs.cast(ti.f64)))
+                                else:
+                                    self.tally[2] += 1
+                    if ti.static(not e.fill):
+                        self.emit_acc[e.index] = frac
+
+    @ti.kernel
+    def count_slots(self):
+        """Each emitter cell's target: the lattice points in it (set-up, same formula as emit)."""
+        for e in ti.static(self.em):
+            for k in range(e.k0, e.k1):
+                c = self.emitter_cell(self.slot_x[k], e)
+                ti.atomic_add(e.tgt[c], 1)
+
+    @ti.func
+    def sink_body(self):
+        """Delete particles inside sinks: find the first (parallel), then move every survivor
+        after it down in one serial pass (stable: the order is kept)."""
+        self.first_out[None] = self.n_active[None]
+        for p in range(self.n_active[None]):
+            if self.in_sinks(self.x[p]):
+                ti.atomic_min(self.first_out[None], p)
+        for _ in range(1):
+            n = self.n_active[None]
+            j = self.first_out[None]
+            for p in range(self.first_out[None], n):
+                if not self.in_sinks(self.x[p]):
+                    self.move_particle(p, j)
+                    j += 1
+            self.tally[1] += n - j
+            self.n_active[None] = j
+
     # ------------------------------------------------------------------ stage kernels
+    @ti.kernel
+    def emit(self, t: ti.f64, dt: ti.f64):
+        self.emit_body(t, dt)
+
+    @ti.kernel
+    def sink(self):
+        self.sink_body()
+
     @ti.kernel
     def mark_cells(self):
         self.mark_cells_body()
@@ -659,7 +1040,10 @@ class FluidSolver:
         launches some 30 pressure-solver kernels anyway, so fusing the 8 stage kernels
         into two launches saved about 1 % of a 256 x 128 step, while the two big
         kernels took three times as long to compile (21 s against 6 s cold)."""
-        calls = [("mark_cells", lambda dt: self.mark_cells()),
+        calls = []
+        if self.em:
+            calls.append(("emit", self.emit_stage))
+        calls += [("mark_cells", lambda dt: self.mark_cells()),
                  ("clear_grid", lambda dt: self.clear_grid()),
                  ("p2g", lambda dt: self.p2g()),
                  ("grid_update", self.grid_update)]
@@ -669,7 +1053,18 @@ class FluidSolver:
                   ("extrapolate", lambda dt: self.extrapolate()),
                   ("g2p", lambda dt: self.g2p()),
                   ("advect", self.advect)]
+        if self.sinks:
+            calls.append(("sink", lambda dt: self.sink()))
         return calls
+
+    def emit_stage(self, dt):
+        """Launch ``emit`` while some emitter is on, and once more after the last one stopped
+        (to switch the nozzles' inflow boundary off); the substep starts at the sim's t."""
+        t = float(self.clock())
+        on = self.emitter_on(t)
+        if on or self.nozzles_on:
+            self.emit(t, dt)
+        self.nozzles_on = on
 
     def max_speed(self) -> float:
         return float(self.vmax2[None]) ** 0.5
@@ -709,16 +1104,55 @@ class FluidSolver:
 
     def extra_diagnostics(self) -> dict:
         s = self.last_solve
-        return {"pressure_iters": int(s.iterations) if s else 0,
-                "pressure_residual": float(s.residual) if s else 0.0,
-                "pressure_seconds": float(s.seconds) if s else 0.0,
-                "max_divergence": self.max_divergence}
+        out = {"pressure_iters": int(s.iterations) if s else 0,
+               "pressure_residual": float(s.residual) if s else 0.0,
+               "pressure_seconds": float(s.seconds) if s else 0.0,
+               "max_divergence": self.max_divergence}
+        out.update(self.emission_counts())
+        return out
+
+    def active_count(self) -> int:
+        """Live particles (all of them without emitters and sinks)."""
+        return int(self.n_active[None]) if self.dynamic else self.n
+
+    def emission_counts(self) -> dict:
+        """n_particles, and since frame 0: emitted, removed (by sinks), not_emitted (no room),
+        emitted_energy (J, what emitters added: the guard discounts it)."""
+        if not self.dynamic:
+            return {"n_particles": self.n, "emitted": 0, "removed": 0, "not_emitted": 0, "emitted_energy": 0.0}
+        t = self.tally.to_numpy()
+        return {"n_particles": int(self.n_active[None]), "emitted": int(t[0]), "removed": int(t[1]),
+                "not_emitted": int(t[2]), "emitted_energy": float(self.emitted_energy[None])}
+
+    def capacity_warning(self):
+        """One line, the first time emission found no room (None otherwise, and after that)."""
+        if not self.em or self.capacity_warned:
+            return None
+        refused = int(self.tally[2])
+        if refused == 0:
+            return None
+        self.capacity_warned = True
+        return (f"{self.scene.source}: max_particles: the capacity of {self.n} particles is full at "
+                f"t = {float(self.clock()):.4g} s, so emitters stop emitting ({refused} not emitted so far, "
+                f"counted in the not_emitted column); allowed: a larger max_particles, or a sink")
+
+    def extra_state_fields(self) -> dict:
+        """Device state of emitters and sinks for checkpoints (empty without them)."""
+        if not self.dynamic:
+            return {}
+        out = {"n_active": self.n_active, "tally": self.tally, "emitted_energy": self.emitted_energy}
+        if self.em:
+            out["emit_acc"] = self.emit_acc
+        return out
 
     def copy_state_from(self, other):
         """Take particle state from another solver of the same scene (e.g. after a scheme change)."""
         for name in ("x", "v", "C", "m", "mat"):
             getattr(self, name).copy_from(getattr(other, name))
+        for name, f in self.extra_state_fields().items():
+            f.copy_from(other.extra_state_fields()[name])
         self.measure_speed()
 
     def particle_arrays(self):
-        return {"x": self.x.to_numpy(), "v": self.v.to_numpy(), "material": self.mat.to_numpy()}
+        n = self.active_count()
+        return {"x": self.x.to_numpy()[:n], "v": self.v.to_numpy()[:n], "material": self.mat.to_numpy()[:n]}
