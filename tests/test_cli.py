@@ -36,7 +36,15 @@ def test_scene_runs_at_toy_size(scene, tmp_path):
                 continue                      # pressure columns stay empty for MPM
             assert math.isfinite(float(v)), (k, v)
     m0 = float(rows[0]["mass"])
-    assert all(abs(float(r["mass"]) - m0) <= 1e-6 * m0 for r in rows)   # particles carry mass: exact
+    n0 = int(rows[0]["n_particles"])
+    if all(int(r["emitted"]) == 0 and int(r["removed"]) == 0 for r in rows):
+        assert all(abs(float(r["mass"]) - m0) <= 1e-6 * m0 for r in rows)   # particles carry mass: exact
+        assert all(int(r["n_particles"]) == n0 for r in rows)
+    else:   # emitters / sinks: the live count adds up, and every live particle carries its mass
+        for r in rows:
+            n = int(r["n_particles"])
+            assert n == n0 + int(r["emitted"]) - int(r["removed"])
+            assert abs(float(r["mass"]) - m0 * n / n0) <= 1e-5 * m0 * n / n0
     assert float(rows[2]["time"]) == pytest.approx(2 * float(rows[1]["time"]), rel=1e-8)   # substeps fill frames exactly
 
 
