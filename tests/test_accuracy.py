@@ -138,6 +138,15 @@ def test_plan_and_helpers():
     t = [i * 0.01 for i in range(400)]
     s = [math.sin(2 * math.pi * x / 1.3) for x in t]
     assert period_from_crossings(crossings(t[1:], s[1:])) == pytest.approx(1.3, rel=1e-3)
+    # log-log interpolation: exact on a power law, extended past the ends, and a nearly flat sweep
+    # (PIC's error hardly falling with the grid) extrapolates to infinity instead of overflowing
+    from taichi_apic.studies.findings import _interp_loglog
+    import numpy as np
+    xs, ys = np.array([1.0, 2.0, 4.0]), np.array([3.0, 12.0, 48.0])
+    assert _interp_loglog(xs, ys, 3.0) == (pytest.approx(27.0), False)
+    assert _interp_loglog(xs, ys, 8.0) == (pytest.approx(192.0), True)
+    flat_err, times = np.array([0.984, 0.9999]), np.array([1.8, 0.1])
+    assert _interp_loglog(flat_err, times, 0.0078) == (math.inf, True)
 
 
 def test_cli_lists_the_quick_study(capsys):

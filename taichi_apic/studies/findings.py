@@ -82,7 +82,10 @@ def _interp_loglog(xs, ys, x):
     else:
         i, extra = int(np.searchsorted(lx, t)) - 1, False
     s = (ly[i + 1] - ly[i]) / (lx[i + 1] - lx[i]) if lx[i + 1] != lx[i] else 0.0
-    return float(math.exp(ly[i] + s * (t - lx[i]))), extra
+    v = ly[i] + s * (t - lx[i])
+    # a nearly flat sweep extrapolates to absurd values: past e^700 say infinite (the callers
+    # report 'beyond reach') instead of overflowing
+    return (float(math.exp(v)) if v < 700 else float("inf")), extra
 
 
 # physics behind results that look odd at first sight (facts about the set-ups, not numbers)
