@@ -114,10 +114,11 @@ class Diagnostics:
         extra = self.s.extra_diagnostics() if hasattr(self.s, "extra_diagnostics") else {}
         out = {k: extra.get(k, "") for k in FLUID_COLUMNS}
         counts = {"n_particles": self.s.n, "emitted": 0, "removed": 0, "not_emitted": 0}
-        counts.update({k: extra[k] for k in COUNT_COLUMNS if k in extra})
+        em = self.s.emission_counts() if hasattr(self.s, "emission_counts") else {}
+        counts.update({k: em[k] for k in COUNT_COLUMNS if k in em})
         out.update(counts)
         # not a CSV column: the energy emitters added since frame 0 (the guard discounts it)
-        out["emitted_energy"] = float(extra.get("emitted_energy", 0.0))
+        out["emitted_energy"] = float(em.get("emitted_energy", 0.0))
         return out
 
     def angular_momentum_vector(self):

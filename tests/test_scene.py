@@ -314,7 +314,8 @@ def test_unknown_top_level_table_with_suggestion():
     d["bodys"] = d.pop("bodies")
     assert error_of(d) == (
         "scenes/x.toml: bodys: unknown key; allowed: name, description, solver, dim, gravity, domain, "
-        "transfer, time, materials, bodies, colliders, render, output, pressure (did you mean 'bodies'?)")
+        "transfer, time, materials, bodies, colliders, render, output, pressure, emitters, sinks, max_particles "
+        "(did you mean 'bodies'?)")
 
 
 def test_shape_specific_key_refused():

@@ -1108,7 +1108,6 @@ class FluidSolver:
                "pressure_residual": float(s.residual) if s else 0.0,
                "pressure_seconds": float(s.seconds) if s else 0.0,
                "max_divergence": self.max_divergence}
-        out.update(self.emission_counts())
         return out
 
     def active_count(self) -> int:
