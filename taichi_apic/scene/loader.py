@@ -552,31 +552,7 @@ def _body(c: _Checker, i: int, v: Any, domain: Domain, materials: Tuple[Material
     if mat not in names:
         c.fail(f"{p}.material", f"{mat!r} is not a declared material", ", ".join(names) + _suggest(mat, names))
     kw: Dict[str, Any] = dict(shape=shape, material=mat)
-    size = domain.size
-    inside = f"0 <= {{k}} <= size on every axis (size = {_fmt(list(size))})"
-    if shape == "box":
-        lo = c.vector(f"{p}.min", c.required(p, t, "min", f"a list of {dim} numbers (metres)"), dim, _ANY, "min")
-        hi = c.vector(f"{p}.max", c.required(p, t, "max", f"a list of {dim} numbers (metres)"), dim, _ANY, "max")
-        for k in range(dim):
-            if not lo[k] < hi[k]:
-                c.fail(f"{p}.max", f"{_fmt(list(hi))} is not above min {_fmt(list(lo))} on axis {k}",
-                       "min < max on every axis")
-        for key, vec in (("min", lo), ("max", hi)):
-            for k in range(dim):
-                if not 0.0 <= vec[k] <= size[k]:
-                    c.fail(f"{p}.{key}", f"{_fmt(list(vec))} lies outside the domain on axis {k}",
-                           inside.format(k=key))
-        kw.update(min=lo, max=hi)
-    else:
-        ctr = c.vector(f"{p}.center", c.required(p, t, "center", f"a list of {dim} numbers (metres)"),
-                       dim, _ANY, "center")
-        rad = c.number(f"{p}.radius", c.required(p, t, "radius", "radius > 0 (metres)"), _POS, "radius")
-        for k in range(dim):
-            if not (ctr[k] - rad >= 0.0 and ctr[k] + rad <= size[k]):
-                c.fail(p, f"the sphere of radius {_fmt(rad)} at {_fmt(list(ctr))} pokes out of the domain "
-                          f"on axis {k}",
-                       f"radius <= center <= size - radius on every axis (size = {_fmt(list(size))})")
-        kw.update(center=ctr, radius=rad)
+    kw.update(_region(c, p, t, shape, domain))
     kw["ppc"] = c.opt(t, "ppc", 4, lambda x: c.integer(f"{p}.ppc", x, _R(1, 64), "ppc"))
     kw["velocity"] = c.opt(t, "velocity", (0.0,) * dim,
                            lambda x: c.vector(f"{p}.velocity", x, dim, _ANY, "velocity"))
@@ -701,7 +677,7 @@ def _colliders(c: _Checker, v: Any) -> Tuple[Collider, ...]:
 
 
 def _region(c: _Checker, p: str, t: Dict[str, Any], shape: str, domain: Domain) -> Dict[str, Any]:
-    """min/max (box) or center/radius (sphere) of an emitter or sink, inside the domain box."""
+    """min/max (box) or center/radius (sphere) of a body, an emitter or a sink, inside the domain box."""
     dim, size = c.dim, domain.size
     if shape == "box":
         lo = c.vector(f"{p}.min", c.required(p, t, "min", f"a list of {dim} numbers (metres)"), dim, _ANY, "min")

@@ -105,19 +105,30 @@ class Material:
 
 
 @dataclass(frozen=True)
-class Body:
-    """A region filled with particles of one material.
-
-    box:    ``min``/``max`` corners.   sphere (a disk in 2D): ``center``/``radius``.
-    ``angular_velocity`` is about the body's centre: 2D one component (rad/s,
-    counter-clockwise), 3D three components.
-    """
+class Placed:
+    """A box (``min``/``max`` corners) or sphere (a disk in 2D: ``center``/``radius``)
+    of one material: what bodies and emitters share."""
     shape: str
     material: str
     min: Optional[Vec] = None
     max: Optional[Vec] = None
     center: Optional[Vec] = None
     radius: Optional[float] = None
+
+    @property
+    def centroid(self) -> Vec:
+        if self.shape == "sphere":
+            return self.center
+        return tuple(0.5 * (a + b) for a, b in zip(self.min, self.max))
+
+
+@dataclass(frozen=True)
+class Body(Placed):
+    """A region filled with particles of one material.
+
+    ``angular_velocity`` is about the body's centre: 2D one component (rad/s,
+    counter-clockwise), 3D three components.
+    """
     ppc: int = 4                   # particles per cell (total, not per axis)
     velocity: Optional[Vec] = None
     angular_velocity: Tuple[float, ...] = (0.0,)
@@ -128,12 +139,6 @@ class Body:
     # X = (x - lo_x) / (hi_x - lo_x), Y likewise, U = field_speed
     velocity_field: str = "none"
     field_speed: float = 1.0
-
-    @property
-    def centroid(self) -> Vec:
-        if self.shape == "sphere":
-            return self.center
-        return tuple(0.5 * (a + b) for a, b in zip(self.min, self.max))
 
 
 @dataclass(frozen=True)
@@ -152,7 +157,7 @@ class Collider:
 
 
 @dataclass(frozen=True)
-class Emitter:
+class Emitter(Placed):
     """A source region that injects particles (fluid solver only).
 
     box: ``min``/``max``; sphere (a disk in 2D): ``center``/``radius``.  New
@@ -165,12 +170,6 @@ class Emitter:
     ``set_velocity``: particles already inside the region take ``velocity``
     too while the emitter is on (a nozzle).  Active for ``start <= t < stop``.
     """
-    shape: str
-    material: str
-    min: Optional[Vec] = None
-    max: Optional[Vec] = None
-    center: Optional[Vec] = None
-    radius: Optional[float] = None
     velocity: Optional[Vec] = None
     mode: str = "fill"             # fill | rate
     rate: Optional[float] = None   # particles per second (mode = rate)
