@@ -1145,16 +1145,20 @@ def scene_to_toml(scene: Scene) -> str:
             kv(key, value if key == "model" else (tuple(float(x) for x in value) if key == "color"
                                                    else float(value)))
 
+    def region(r):
+        """The box corners or the sphere of a body, emitter or sink."""
+        if r.shape == "box":
+            kv("min", tuple(r.min))
+            kv("max", tuple(r.max))
+        else:
+            kv("center", tuple(r.center))
+            kv("radius", float(r.radius))
+
     for b in scene.bodies:
         header("[[bodies]]")
         kv("shape", b.shape)
         kv("material", b.material)
-        if b.shape == "box":
-            kv("min", tuple(b.min))
-            kv("max", tuple(b.max))
-        else:
-            kv("center", tuple(b.center))
-            kv("radius", float(b.radius))
+        region(b)
         kv("ppc", b.ppc)
         kv("velocity", tuple(b.velocity) if b.velocity is not None else (0.0,) * scene.dim)
         w = tuple(b.angular_velocity)
@@ -1178,12 +1182,7 @@ def scene_to_toml(scene: Scene) -> str:
         header("[[emitters]]")
         kv("shape", e.shape)
         kv("material", e.material)
-        if e.shape == "box":
-            kv("min", tuple(e.min))
-            kv("max", tuple(e.max))
-        else:
-            kv("center", tuple(e.center))
-            kv("radius", float(e.radius))
+        region(e)
         kv("velocity", tuple(e.velocity))
         kv("mode", e.mode)
         if e.rate is not None:
@@ -1200,12 +1199,7 @@ def scene_to_toml(scene: Scene) -> str:
     for sk in scene.sinks:
         header("[[sinks]]")
         kv("shape", sk.shape)
-        if sk.shape == "box":
-            kv("min", tuple(sk.min))
-            kv("max", tuple(sk.max))
-        else:
-            kv("center", tuple(sk.center))
-            kv("radius", float(sk.radius))
+        region(sk)
 
     r = scene.render
     header("[render]")
