@@ -7,7 +7,7 @@ from __future__ import annotations
 import copy
 import math
 import re
-import tomllib
+from taichi_apic.scene.loader import tomllib  # tomli on Python < 3.11
 
 import pytest
 from hypothesis import HealthCheck, given, settings

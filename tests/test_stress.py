@@ -9,7 +9,7 @@ f64 as well; ``taichi-apic study stability`` runs the same cases at full size.
 """
 import functools
 import os
-import tomllib
+from taichi_apic.scene.loader import tomllib  # tomli on Python < 3.11
 
 import pytest
 
