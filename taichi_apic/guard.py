@@ -190,13 +190,16 @@ class ParticleScan:
                         ti.atomic_min(self.Jw[None][0], J)
                         ti.atomic_max(self.Jw[None][1], J)
                         self.n_water[None] += 1
-        # second pass: the lowest index that attains each extreme (deterministic)
+        # second pass: the lowest index that attains each extreme (deterministic).  Within a
+        # relative 1e-12, not ==: the two passes need not round the same products alike (FMA
+        # contraction), and an exact compare once matched no particle (the message then lost
+        # its worst particle)
         for p in range(self.live()):
             if not self.particle_nonfinite(p):
                 if self.out_max[None] > 0:
-                    if self.outside_by(p) == self.out_max[None]:
+                    if self.out_max[None] - self.outside_by(p) <= 1e-12 * self.out_max[None]:
                         ti.atomic_min(self.worst_out[None], p)
-                if self.s.v[p].cast(ti.f64).norm_sqr() == self.v2max[None]:
+                if self.v2max[None] - self.s.v[p].cast(ti.f64).norm_sqr() <= 1e-12 * self.v2max[None]:
                     ti.atomic_min(self.fastest[None], p)
 
     def run(self) -> dict:
@@ -380,9 +383,12 @@ class Guard:
         return out
 
     def advice(self, check: str, worst: dict) -> str:
-        tm = self.sim.scene.time
+        scene = self.sim.scene
+        tm = scene.time
         if tm.dt is not None:
             steps = f"a smaller time.dt (now {tm.dt:.3g} s) for more substeps"
+        elif scene.solver == "fluid":
+            steps = f"a smaller time.cfl (now {tm.cfl:g}) for more substeps"
         else:
             steps = (f"a smaller time.cfl (now {tm.cfl:g}) or time.wave_cfl (now {tm.wave_cfl:g}) "
                      f"for more substeps")
@@ -391,7 +397,14 @@ class Guard:
         mat = self.sim.scene.material(worst["material"]) if worst.get("material") else None
         solids = [m for m in self.sim.scene.materials if m.model != "water"]
         waters = [m for m in self.sim.scene.materials if m.model == "water"]
-        if (mat is not None and mat.model == "water") or (mat is None and waters and not solids):
+        if scene.solver == "fluid":
+            # incompressible: no sound speed to raise; what adds energy is the packing correction
+            # pushing over-packed cells apart (bodies or emitters seeded into the wall band, say)
+            dom = scene.domain
+            soft = (f", or a smaller pressure.volume_correction (now {self.sim.solver.kappa:g} 1/s), and check "
+                    f"that no body or emitter reaches into the {dom.wall_cells}-cell wall band "
+                    f"({dom.wall_cells * self.sim.solver.dx:.3g} m from each wall)")
+        elif (mat is not None and mat.model == "water") or (mat is None and waters and not solids):
             m = mat or waters[0]
             # weakly compressible water needs its sound speed well above the flow speed
             soft = (f", or a stiffer water ({m.name!r}: bulk_modulus = {m.bulk_modulus:.3g} Pa gives "

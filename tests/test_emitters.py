@@ -360,6 +360,14 @@ def test_emitter_and_sink_in_3d_keep_the_energy_budget():
     assert c["emitted"] > 0
     assert d["max_speed"] == pytest.approx(2.5, rel=0.05)
     assert max(budget[1:]) <= budget[0] * 1.01, budget
+    # the guard's scan names a live particle as the fastest, and its advice fits the fluid solver
+    from taichi_apic.guard import Guard
+    g = Guard(sim)
+    assert g.check(d) is None and 0 <= g.last["fastest"] < d["n_particles"]
+    advice = g.advice("energy", {})
+    assert advice == ("a smaller time.cfl (now 0.5) for more substeps, or a smaller pressure.volume_correction "
+                      "(now 20 1/s), and check that no body or emitter reaches into the 3-cell wall band "
+                      "(0.125 m from each wall)")
 
 
 def cli(*args):
