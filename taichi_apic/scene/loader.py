@@ -541,12 +541,19 @@ def _volume_and_count(dim: int, b: Body, dx: float) -> Tuple[float, float]:
     return vol, cells * b.ppc
 
 
+def _shape(c: _Checker, p: str, t: Dict[str, Any], shape_keys, what: str) -> str:
+    """The required ``shape`` of a body, emitter or sink, and only the keys that shape allows."""
+    art = "an" if what[0] in "aeiou" else "a"
+    shape = c.choice(f"{p}.shape", c.required(p, t, "shape", ", ".join(SHAPES)), SHAPES, f"{art} {what} shape")
+    c.only(p, t, shape_keys[shape], f"a {shape} {what}")
+    return shape
+
+
 def _body(c: _Checker, i: int, v: Any, domain: Domain, materials: Tuple[Material, ...]) -> Body:
     p = f"bodies[{i}]"
     t = c.table(p, v, BODY_KEYS, "a [[bodies]] table")
     dim = c.dim
-    shape = c.choice(f"{p}.shape", c.required(p, t, "shape", ", ".join(SHAPES)), SHAPES, "a body shape")
-    c.only(p, t, BODY_SHAPE_KEYS[shape], f"a {shape} body")
+    shape = _shape(c, p, t, BODY_SHAPE_KEYS, "body")
     names = [m.name for m in materials]
     mat = c.string(f"{p}.material", c.required(p, t, "material", ", ".join(names)), ", ".join(names))
     if mat not in names:
@@ -708,8 +715,7 @@ def _emitter(c: _Checker, i: int, v: Any, domain: Domain, materials, solver: str
     p = f"emitters[{i}]"
     t = c.table(p, v, EMITTER_KEYS, "an [[emitters]] table")
     dim = c.dim
-    shape = c.choice(f"{p}.shape", c.required(p, t, "shape", ", ".join(SHAPES)), SHAPES, "an emitter shape")
-    c.only(p, t, EMITTER_SHAPE_KEYS[shape], f"a {shape} emitter")
+    shape = _shape(c, p, t, EMITTER_SHAPE_KEYS, "emitter")
     names = [m.name for m in materials]
     by_name = {m.name: m for m in materials}
     default_mat = bodies[0].material
@@ -787,8 +793,7 @@ def _emitters(c: _Checker, v: Any, domain: Domain, materials, solver: str, bodie
 def _sink(c: _Checker, i: int, v: Any, domain: Domain) -> Sink:
     p = f"sinks[{i}]"
     t = c.table(p, v, SINK_KEYS, "a [[sinks]] table")
-    shape = c.choice(f"{p}.shape", c.required(p, t, "shape", ", ".join(SHAPES)), SHAPES, "a sink shape")
-    c.only(p, t, SINK_SHAPE_KEYS[shape], f"a {shape} sink")
+    shape = _shape(c, p, t, SINK_SHAPE_KEYS, "sink")
     return Sink(shape=shape, **_region(c, p, t, shape, domain))
 
 
