@@ -34,12 +34,14 @@ velocity fields, with the attribute names x, v, C, m, mat, F, J, Jp where they m
 import json
 import os
 import re
-import tempfile
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import taichi as ti
+
+from taichi_apic.atomic import write_atomic
+from taichi_apic.solvers.binning import clone_field
 
 FORMAT = 1
 CKPT_DIR = "checkpoints"
@@ -76,14 +78,6 @@ def state_fields(solver) -> Dict[str, object]:
     return out
 
 
-def _clone(f):
-    if isinstance(f, ti.MatrixField):
-        if f.ndim == 1:
-            return ti.Vector.field(f.n, f.dtype, f.shape)
-        return ti.Matrix.field(f.n, f.m, f.dtype, f.shape)
-    return ti.field(f.dtype, f.shape)
-
-
 @ti.data_oriented
 class Snapshot:
     """A copy of the state on the device, taken at each frame boundary (``take``).
@@ -98,7 +92,7 @@ class Snapshot:
         self.fields = state_fields(sim.solver)
         self.names = list(self.fields)
         self.src = [self.fields[k] for k in self.names]
-        self.dst = [_clone(f) for f in self.src]
+        self.dst = [clone_field(f) for f in self.src]
         self.copies = dict(zip(self.names, self.dst))
         self.clock = None
         self.extra = {}
@@ -149,48 +143,6 @@ def list_checkpoints(out: str) -> List[Tuple[int, str]]:
 def latest(out: str) -> Optional[str]:
     found = list_checkpoints(out)
     return found[-1][1] if found else None
-
-
-def _fsync_dir(path: str):
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def file_mode() -> int:
-    """The mode open() would give a new file (mkstemp makes them 0600)."""
-    um = os.umask(0)
-    os.umask(um)
-    return 0o666 & ~um
-
-
-def write_atomic(path: str, write) -> str:
-    """Call ``write(fileobj)`` on a temporary file next to ``path``, fsync, rename onto ``path``."""
-    d = os.path.dirname(path) or "."
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=d)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    _fsync_dir(d)
-    return path
 
 
 def save(path: str, arrays: Dict[str, np.ndarray], meta: dict, scene_toml: str) -> str:

@@ -18,11 +18,10 @@ import csv
 import io
 import math
 import os
-import tempfile
 
 import numpy as np
 
-from taichi_apic.checkpoint import file_mode
+from taichi_apic.atomic import atomic_target, write_atomic
 from taichi_apic.diagnostics import COLUMNS
 
 
@@ -48,24 +47,6 @@ def read_diagnostics(path: str):
     return list(csv.DictReader(io.StringIO("".join(lines))))
 
 
-def _write_text_atomic(path: str, text: str):
-    d = os.path.dirname(path) or "."
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=d)
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
 class DiagnosticsCSV:
     """``diagnostics.csv``: one row per frame (columns ``diagnostics.COLUMNS``).
 
@@ -88,7 +69,7 @@ class DiagnosticsCSV:
                 except ValueError:
                     pass
             text = "".join(kept)
-        _write_text_atomic(path, text)
+        write_atomic(path, lambda f: f.write(text.encode("utf-8")))
         self.fd = os.open(path, os.O_WRONLY | os.O_APPEND)
 
     def write(self, row: dict):
@@ -154,18 +135,8 @@ class ParticleExporter:
         """``particles/NNNNN.ply|vtu``, written under a hidden temporary name and renamed."""
         from taichi_apic.export import write_particles
         path = os.path.join(self.dir, f"{frame:05d}.{self.fmt}")
-        fd, tmp = tempfile.mkstemp(prefix=f".{frame:05d}.", suffix=f".tmp.{self.fmt}", dir=self.dir)
-        os.close(fd)
-        try:
+        with atomic_target(path, suffix=f".tmp.{self.fmt}") as tmp:
             write_particles(tmp, parts["x"], parts["v"], parts["material"])
-            os.chmod(tmp, file_mode())
-            os.replace(tmp, path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-            raise
 
 
 def finite(row: dict) -> bool:

@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Dict, Optional
 
 import numpy as np
+
+from taichi_apic.atomic import atomic_target
 
 VIDEO_KINDS = ("mp4", "gif", "none")
 _FRAME_NAME = re.compile(r"(\d{5,})\.png")
@@ -28,15 +29,6 @@ def _check_image(image) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
-def _atomic_target(path: Path, suffix: str) -> Path:
-    """A fresh temporary file next to ``path`` (hidden, so globs for the real name skip it)."""
-    from taichi_apic.checkpoint import file_mode
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=suffix, dir=path.parent)
-    os.close(fd)
-    os.chmod(tmp, file_mode())      # mkstemp makes 0600; give the umask's mode, as open() would
-    return Path(tmp)
-
-
 def write_png_atomic(path, image: np.ndarray) -> Path:
     """Write a (height, width, 3|4) uint8 image as PNG at ``path``, atomically.
 
@@ -47,14 +39,8 @@ def write_png_atomic(path, image: np.ndarray) -> Path:
 
     img = _check_image(image)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _atomic_target(path, ".png.tmp")
-    try:
+    with atomic_target(path, ".png.tmp") as tmp:
         iio.imwrite(tmp, img, extension=".png")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return path
 
 
@@ -144,16 +130,11 @@ class FrameWriter:
             return None
         paths = [self._frames[k] for k in sorted(self._frames)]
         target = self.out_dir / f"{self.name}.{self.video}"
-        tmp = _atomic_target(target, f".tmp.{self.video}")
-        try:
+        with atomic_target(target, f".tmp.{self.video}") as tmp:
             if self.video == "mp4":
-                self._write_mp4(tmp, paths)
+                self._write_mp4(Path(tmp), paths)
             else:
-                self._write_gif(tmp, paths)
-            os.replace(tmp, target)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+                self._write_gif(Path(tmp), paths)
         self._result = target
         return target
 

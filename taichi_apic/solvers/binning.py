@@ -27,7 +27,8 @@ import taichi as ti
 TASK = 512
 
 
-def _clone(f):
+def clone_field(f):
+    """A new field of the same kind, dtype and shape as ``f`` (scalar, vector or matrix)."""
     if isinstance(f, ti.MatrixField):
         if f.ndim == 1:
             return ti.Vector.field(f.n, f.dtype, f.shape)
@@ -62,7 +63,7 @@ class SlabBinning:
         self.slab_p = ti.field(ti.i32, self.NS + 1)
         self.flag = ti.field(ti.i32, ())
         self.fields = s.particle_fields()
-        self.tmps = [_clone(f) for f in self.fields]
+        self.tmps = [clone_field(f) for f in self.fields]
         self.sorts = 0
 
     @staticmethod
