@@ -126,6 +126,19 @@ def cmd_check(args) -> int:
     return 0
 
 
+def _check_writable(out: str, flag: str, make: str = None):
+    """Create ``make`` (a folder) if given and write-test ``out``: a one-line UsageError if not."""
+    try:
+        if make:
+            os.makedirs(make, exist_ok=True)
+        probe = os.path.join(out, ".write_test")
+        with open(probe, "w") as f:
+            f.write("")
+        os.remove(probe)
+    except OSError as e:
+        raise UsageError(f"{flag}: cannot write to {out} ({e.strerror}); allowed: a writable folder")
+
+
 def _prepare_out(scene, args) -> str:
     out = args.out or os.path.join("out", scene.name)
     if os.path.exists(out) and not os.path.isdir(out):
@@ -133,14 +146,7 @@ def _prepare_out(scene, args) -> str:
     if os.path.isdir(out) and os.listdir(out) and not args.overwrite:
         raise UsageError(f"--out: {out} already holds files; allowed: a new or empty folder, "
                          f"or pass --overwrite")
-    try:
-        os.makedirs(os.path.join(out, "frames"), exist_ok=True)
-        probe = os.path.join(out, ".write_test")
-        with open(probe, "w") as f:
-            f.write("")
-        os.remove(probe)
-    except OSError as e:
-        raise UsageError(f"--out: cannot write to {out} ({e.strerror}); allowed: a writable folder")
+    _check_writable(out, "--out", make=os.path.join(out, "frames"))
     if args.overwrite:
         # checkpoints too: a later --resume must never pick up an older run's state
         for sub in ("frames", "particles", "checkpoints"):
@@ -227,13 +233,7 @@ def _prepare_resume(args):
             raise UsageError(f"--frames: {args.frames} is below the checkpoint's frame {ck.frame}; "
                              f"allowed: --frames >= {ck.frame} with --resume")
         scene = apply_overrides(scene, frames=args.frames)
-    try:
-        probe = os.path.join(out, ".write_test")
-        with open(probe, "w") as f:
-            f.write("")
-        os.remove(probe)
-    except OSError as e:
-        raise UsageError(f"--resume: cannot write to {out} ({e.strerror}); allowed: a writable folder")
+    _check_writable(out, "--resume")
     return scene, out, ck
 
 
