@@ -35,18 +35,13 @@ def check(r):
     assert r.energy_growth <= c.energy_tol, (
         f"{where}: total energy grew by {r.energy_growth:.3g} of what the scene has to spend "
         f"(allowed {c.energy_tol}: {c.why})")
-    if c.detF is not None:
-        assert r.detF is not None
-        assert c.detF[0] <= r.detF[0] and r.detF[1] <= c.detF[1], (
-            f"{where}: det F in [{r.detF[0]:.3f}, {r.detF[1]:.3f}], allowed [{c.detF[0]}, {c.detF[1]}]: {c.why}")
-    if c.detF_bulk is not None:
-        assert c.detF_bulk[0] <= r.detF_bulk[0] and r.detF_bulk[1] <= c.detF_bulk[1], (
-            f"{where}: bulk det F (1st-99th percentile) in [{r.detF_bulk[0]:.3f}, {r.detF_bulk[1]:.3f}], "
-            f"allowed [{c.detF_bulk[0]}, {c.detF_bulk[1]}]: {c.why}")
-    if c.J is not None:
-        assert r.J is not None
-        assert c.J[0] <= r.J[0] and r.J[1] <= c.J[1], (
-            f"{where}: J in [{r.J[0]:.3f}, {r.J[1]:.3f}], allowed [{c.J[0]}, {c.J[1]}]: {c.why}")
+    for what, allowed, got in (("det F", c.detF, r.detF),
+                               ("bulk det F (1st-99th percentile)", c.detF_bulk, r.detF_bulk),
+                               ("J", c.J, r.J)):
+        if allowed is not None:
+            assert got is not None, f"{where}: no {what} measured"
+            assert allowed[0] <= got[0] and got[1] <= allowed[1], (
+                f"{where}: {what} in [{got[0]:.3f}, {got[1]:.3f}], allowed [{allowed[0]}, {allowed[1]}]: {c.why}")
     assert not r.problems, r.problems
 
 
