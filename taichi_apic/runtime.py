@@ -6,10 +6,57 @@ what bare literals default to.
 """
 from __future__ import annotations
 
+import ast
+import atexit
+import functools
+
 import taichi as ti
 
 _ARCHS = {"cpu": "cpu", "gpu": "gpu", "cuda": "cuda", "vulkan": "vulkan", "metal": "metal"}
 _state = {"arch": None}
+
+
+def _lean_source_positions():
+    """Make Taichi's per-node source positions cheap (it formats them for every AST node).
+
+    Taichi 1.7 turns each kernel's Python AST into its IR on every run, cache hit or not,
+    and for every node formats a caret-annotated source excerpt through ``textwrap``, to
+    have it ready should that node raise: half of a warm 3D start.  The same text without
+    the line wrapping costs a fraction; error messages keep file, line, code and carets.
+    """
+    try:
+        from taichi.lang.ast import ast_transformer_utils as atu
+        ctx_cls = atu.ASTTransformerContext
+    except (ImportError, AttributeError):
+        return
+    if getattr(ctx_cls.get_pos_info, "_lean", False):
+        return
+
+    def get_pos_info(self, node):
+        src = self.src
+        first = node.lineno - 1
+        last = max(node.body[0].lineno - 2, first) if isinstance(
+            node, (ast.For, ast.While, ast.FunctionDef, ast.If)) else node.end_lineno - 1
+        msg = f'File "{self.file}", line {node.lineno + self.lineno_offset}, in {self.func.func.__name__}:\n'
+        lines = src[first:last + 1]
+        if len(lines) == 1:
+            col = self.indent + node.col_offset
+            end = self.indent + node.end_col_offset
+            return msg + lines[0] + "\n" + " " * col + "^" * max(end - col, 1) + "\n"
+        return msg + "\n".join(lines) + "\n"
+
+    get_pos_info._lean = True
+    ctx_cls.get_pos_info = get_pos_info
+
+    # a ti.func's source is read (inspect + a file scan) at every call site it is inlined
+    # into; the source of a loaded function does not change, so read it once per function
+    from taichi.lang import kernel_impl as ki
+    for name in ("getsourcelines", "getsourcefile"):
+        read = getattr(ki, name, None)
+        if read is not None and not getattr(read, "_lean", False):
+            cached = functools.lru_cache(maxsize=None)(read)
+            cached._lean = True
+            setattr(ki, name, cached)
 
 
 def real(precision: str):
@@ -30,9 +77,24 @@ def init(arch: str = "cpu", precision: str = "f32", threads: int | None = None,
               log_level=ti.WARN, kernel_profiler=profiler, random_seed=0)
     if threads:
         kw["cpu_max_num_threads"] = int(threads)
+    _lean_source_positions()
     ti.init(**kw)
     _state["arch"] = arch
+    # Taichi writes its offline kernel cache only when its program is finalized, which a
+    # process holding live fields never reaches by itself: finalize at exit, every exit path
+    atexit.register(finalize)
     return arch
+
+
+def finalize():
+    """Tear Taichi's program down once (writes the offline kernel cache to disk)."""
+    if _state["arch"] is None:
+        return
+    _state["arch"] = None
+    try:
+        ti.reset()
+    except Exception:           # an exit path must never fail on the cache
+        pass
 
 
 def is_cpu() -> bool:
