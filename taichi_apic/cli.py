@@ -186,6 +186,33 @@ class _DeferInterrupts:
         return False
 
 
+def _clock(seconds: float) -> str:
+    """m:ss, or h:mm:ss past an hour."""
+    s = int(round(seconds))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
+
+
+def _compile_key(scene, threads) -> str:
+    """What decides the compiled kernels of a run: the scene (frame count aside), arch,
+    precision, threads, Taichi's version and this package's source files."""
+    import hashlib
+    from dataclasses import replace
+
+    import taichi as ti
+
+    from taichi_apic.scene.loader import scene_to_toml
+    h = hashlib.sha1()
+    h.update(scene_to_toml(replace(scene, time=replace(scene.time, frames=1))).encode())
+    h.update(repr((scene.output.arch, scene.output.precision, threads, ti.__version__)).encode())
+    pkg = os.path.dirname(os.path.abspath(__file__))
+    for root, _, files in sorted(os.walk(pkg)):
+        for f in sorted(files):
+            if f.endswith(".py"):
+                st = os.stat(os.path.join(root, f))
+                h.update(f"{root}/{f}:{st.st_size}:{st.st_mtime_ns}".encode())
+    return h.hexdigest()
+
+
 def _sigterm_as_interrupt(signum, frame):
     raise KeyboardInterrupt
 
@@ -258,6 +285,13 @@ def cmd_run(args) -> int:
     from taichi_apic.sinks import DiagnosticsCSV, FrameRenderer, ParticleExporter
 
     t_setup = time.perf_counter()
+    key = _compile_key(scene, threads)
+    if not args.quiet:
+        if runtime.kernels_cached(key):
+            print("kernels: loading from Taichi's cache (this configuration ran before)", flush=True)
+        else:
+            print(f"kernels: compiling (first run of this configuration: seconds in 2D, 5-15 s in 3D); "
+                  f"later runs load them from {runtime.cache_folder()} and start in seconds", flush=True)
     sim = Simulation(scene)
     notes = []
     if ck is not None:
@@ -334,6 +368,8 @@ def cmd_run(args) -> int:
                 keep_state()
         else:
             failure = None
+        frame0 = sim.frame
+        t_first = time.perf_counter()
         while failure is None and sim.frame < scene.time.frames:
             if gui is not None:
                 if not gui.poll():
@@ -347,9 +383,16 @@ def cmd_run(args) -> int:
             if failure is not None:
                 break
             emit(row)
+            if sim.frame == frame0 + 1:
+                runtime.record_cached(key)      # the kernels of every stage are compiled by now
+                t_first = time.perf_counter()
             if not args.quiet:
+                left = scene.time.frames - sim.frame
+                done = sim.frame - frame0 - 1           # frames since the first (which compiles)
+                eta = _clock((time.perf_counter() - t_first) / done * left) if done > 0 else "--:--"
                 line = (f"frame {sim.frame:4d}/{scene.time.frames}  t = {sim.t:7.3f} s  dt = {dt:.2e} s "
-                        f"({steps} substeps)  max|v| = {row['max_speed']:.3g} m/s  wall {row['wall_s']:6.1f} s")
+                        f"({steps} substeps)  max|v| = {row['max_speed']:.3g} m/s  wall {row['wall_s']:6.1f} s"
+                        f"  eta {eta}")
                 print(("\r" + line) if tty else line, end="" if tty else "\n", flush=True)
             keep_state()
         if failure is not None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import ast
 import atexit
 import functools
+import os
 
 import taichi as ti
 
@@ -74,7 +75,17 @@ def init(arch: str = "cpu", precision: str = "f32", threads: int | None = None,
     if _state["arch"] is not None:
         return _state["arch"]
     kw = dict(arch=getattr(ti, _ARCHS[arch]), default_fp=real(precision),
-              log_level=ti.WARN, kernel_profiler=profiler, random_seed=0)
+              log_level=ti.WARN, kernel_profiler=profiler, random_seed=0,
+              advanced_optimization=False)
+    # Taichi's own "advanced" IR optimisations grow much faster than linearly with a kernel's
+    # size; the fused 3D substeps unroll 27-node stencils and a polar decomposition, so they
+    # made 80-90 % of a cold 3D start (jelly_3d 30 s -> 7 s, dam_break_3d 56 s -> 15 s without
+    # them) while LLVM's optimiser, which still runs, recovers the speed: tools/bench_mpm.py
+    # and tools/bench_fluid.py measure the steps as fast or faster (README, "Speed").
+    # TI_ADVANCED_OPTIMIZATION=1 / TI_LOG_LEVEL=debug in the environment take precedence.
+    for key in ("advanced_optimization", "log_level"):
+        if os.environ.get("TI_" + key.upper()):
+            kw.pop(key)
     if threads:
         kw["cpu_max_num_threads"] = int(threads)
     _lean_source_positions()
@@ -92,10 +103,51 @@ def finalize():
         return
     _state["arch"] = None
     try:
+        cfg = ti.lang.impl.current_cfg()
+        folder, enabled = cfg.offline_cache_file_path, cfg.offline_cache
         ti.reset()
+        if enabled:
+            _write_record(folder)
     except Exception:           # an exit path must never fail on the cache
         pass
 
 
 def is_cpu() -> bool:
     return ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
+
+
+# -- which configurations have their kernels cached --------------------------------------
+# Taichi does not say before compiling whether a kernel is in its cache, so the CLI keeps
+# its own record (next to Taichi's cache files) of the configurations whose kernels a
+# finished process wrote there; a first run says it is compiling, and why it is slow.
+_RECORD = "taichi_apic_compiled.txt"
+_pending = []
+
+
+def cache_folder() -> str:
+    return ti.lang.impl.current_cfg().offline_cache_file_path
+
+
+def kernels_cached(key: str) -> bool:
+    """Whether a process that ran configuration ``key`` has finished in this cache folder."""
+    try:
+        with open(os.path.join(cache_folder(), _RECORD)) as f:
+            return key in {line.strip() for line in f}
+    except OSError:
+        return False
+
+
+def record_cached(key: str):
+    """Add ``key`` to the record once this process has written the cache (at exit)."""
+    _pending.append(key)
+
+
+def _write_record(folder):
+    if not _pending:
+        return
+    try:
+        os.makedirs(folder, exist_ok=True)
+        with open(os.path.join(folder, _RECORD), "a") as f:
+            f.write("".join(k + "\n" for k in _pending))
+    except OSError:             # a read-only cache folder only costs the notice
+        pass

@@ -103,11 +103,13 @@ class MPMSolver:
 
         self.binning = None
         self.binned = False
+        self.G = None                             # binned P2G: per-particle stress affine momentum
         if p2g_mode == "binned":
             from taichi_apic.solvers.binning import SlabBinning
             if SlabBinning.fits(self):
                 self.binning = SlabBinning(self)
                 self.binned = True
+                self.G = ti.Matrix.field(dim, dim, real, n)
             else:
                 self.p2g_mode = "atomic"
                 self.transfer.atomic = True
@@ -167,13 +169,23 @@ class MPMSolver:
 
     @ti.func
     def p2g_particle(self, p, dt):
-        G = self.stress_affine(p, dt)
+        G = ti.Matrix.zero(self.real, self.dim, self.dim)
+        if ti.static(self.binned):
+            G = self.G[p]
+        else:
+            G = self.stress_affine(p, dt)
         self.transfer.p2g(self.x[p], self.m[p], self.v[p], self.C[p], G, True)
 
     @ti.func
     def p2g_body(self, dt):
-        """Scatter momentum, mass and MLS stress of every particle."""
+        """Scatter momentum, mass and MLS stress of every particle.
+
+        Binned: the stress is one pass of its own into ``G``, so that the scatter, which
+        the two slab colours each inline, carries no copy of the material's stress (in 3D
+        a polar decomposition: compiling it twice was most of a cold start)."""
         if ti.static(self.binned):
+            for p in self.x:
+                self.G[p] = self.stress_affine(p, dt)
             self.binning.scatter(dt)
         else:
             for p in self.x:

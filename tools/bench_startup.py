@@ -1,0 +1,86 @@
+"""Benchmark: cold and warm start of every shipped scene, as a user runs it.
+
+For each scene, three fresh processes of ``taichi-apic run SCENE --frames 1`` share one
+new, empty Taichi offline-cache folder (``TI_OFFLINE_CACHE_FILE_PATH``):
+
+1. cold: nothing cached, every kernel is compiled;
+2. warm: the same command again, every kernel should load from the cache;
+3. a third run with Taichi's debug log on, which counts the kernels compiled
+   (``compile_and_cache_kernel``) and loaded (``from cache (``): a warm start
+   compiles none.
+
+"To frame 1" is the time from starting the process to ``frames/00001.png`` (the first
+simulated frame) being on disk; "process" is the whole run, exit included.
+
+    python tools/bench_startup.py [--scenes default,jelly_3d] [--threads N]
+"""
+import argparse
+import glob
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run_once(scene, cache, out, threads, debug=False):
+    env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=cache)
+    if debug:
+        env["TI_LOG_LEVEL"] = "debug"
+    shutil.rmtree(out, ignore_errors=True)
+    cmd = [sys.executable, "-m", "taichi_apic", "run", scene, "--frames", "1", "--out", out,
+           "--video", "none", "--quiet"]
+    if threads:
+        cmd += ["--threads", str(threads)]
+    t0 = time.time()
+    p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
+    total = time.time() - t0
+    if p.returncode != 0:
+        raise RuntimeError(f"{scene}: exit {p.returncode}\n{p.stderr[-3000:]}")
+    frame1 = os.path.join(out, "frames", "00001.png")
+    to_frame = os.stat(frame1).st_mtime - t0
+    log = p.stdout + p.stderr
+    compiled = len(re.findall(r"compile_and_cache_kernel", log))
+    cached = len(re.findall(r"from cache \(", log))
+    return dict(to_frame=to_frame, total=total, compiled=compiled, cached=cached)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", help="comma-separated scene names (default: every scenes/*.toml)")
+    ap.add_argument("--threads", type=int, help="CPU threads for the runs (default: all)")
+    a = ap.parse_args()
+    if a.scenes:
+        scenes = [os.path.join("scenes", s if s.endswith(".toml") else s + ".toml") for s in a.scenes.split(",")]
+    else:
+        scenes = sorted(os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, "scenes", "*.toml")))
+    load = os.getloadavg()[0]
+    print(f"# start-up benchmark: {os.cpu_count()} CPU threads, load average {load:.2f} at start; "
+          f"`taichi-apic run SCENE --frames 1 --video none`, fresh process each, one empty cache per scene")
+    print("| scene | cold: to frame 1 (s) | warm: to frame 1 (s) | cold / warm | warm process (s) "
+          "| warm run: kernels compiled / from cache |")
+    print("|---|---|---|---|---|---|")
+    worst = 0
+    for scene in scenes:
+        tmp = tempfile.mkdtemp(prefix="ta_startup_")
+        try:
+            cache, out = os.path.join(tmp, "cache"), os.path.join(tmp, "out")
+            cold = run_once(scene, cache, out, a.threads)
+            warm = run_once(scene, cache, out, a.threads)
+            count = run_once(scene, cache, out, a.threads, debug=True)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        worst = max(worst, count["compiled"])
+        name = os.path.splitext(os.path.basename(scene))[0]
+        print(f"| {name} | {cold['to_frame']:.1f} | {warm['to_frame']:.1f} | {cold['to_frame'] / warm['to_frame']:.1f}x "
+              f"| {warm['total']:.1f} | {count['compiled']} / {count['cached']} |", flush=True)
+    print(f"# load average {os.getloadavg()[0]:.2f} at the end")
+    return 1 if worst else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
