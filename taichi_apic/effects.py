@@ -135,7 +135,8 @@ def plan(scene) -> Plan:
         dt_mode = (f"adaptive: dt = min({t.cfl:g} dx/(max|v| + sqrt(5 dx |g|)), {t.max_dt:g} s"
                    + (", dx^2/(2 dim nu)" if viscous else "") + f"), substeps fill each 1/{t.fps:g} s frame exactly")
     else:
-        dt_mode = (f"adaptive: dt = min({t.cfl:g} dx/max|v|, {t.wave_cfl:g} dx/c_p, {t.max_dt:g} s), "
+        dt_mode = (f"adaptive: dt = min({t.cfl:g} dx/max|v|, {t.wave_cfl:g} dx/c_p, "
+                   + ("dx^2/(2 dim nu), " if viscous else "") + f"{t.max_dt:g} s), "
                    f"substeps fill each 1/{t.fps:g} s frame exactly")
     p = Plan(solver=scene.solver, dim=scene.dim, scheme=scene.transfer.scheme,
              flip_alpha=scene.transfer.flip_alpha, order=getattr(scene.transfer, "order", 2),

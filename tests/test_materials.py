@@ -125,3 +125,84 @@ def test_snow_clamps_singular_values_and_moves_volume_into_Jp():
     tau1, _, _, _ = pr.eval(Fe, Jp=np.full(N, 1.0))
     tau2, _, _, _ = pr.eval(Fe, Jp=np.full(N, 0.9))
     np.testing.assert_allclose(tau2, tau1 * math.exp(spec.hardening * 0.1), rtol=1e-10)
+
+
+# ---------------------------------------------------------------------------------------
+# MPM water viscosity: the stress gets the full velocity gradient under every transfer
+# ---------------------------------------------------------------------------------------
+@ti.kernel
+def _stress_affine(s: ti.template(), out: ti.template()):
+    for p in s.x:
+        out[p] = s.stress_affine(p, s.real(1.0)).cast(ti.f64)
+
+
+@pytest.mark.parametrize("scheme", ["apic", "rpic", "pic", "flip"])
+def test_viscous_water_stress_is_newtonian_under_every_transfer(scheme):
+    """A linear flow v = A x (traceless, with strain and spin) through one P2G/G2P round trip
+    (dt = 0: nothing moves, J stays 1, so there is no pressure).  Away from the body's edge the
+    quadratic B-spline reproduces a linear field exactly, so the velocity gradient is A and
+    the Kirchhoff stress of a Newtonian fluid is tau = 2 eta sym(A) = eta (A + A^T) (the spin
+    part of A carries no stress).  The solver scatters G_p = -dt V_p D^-1 tau_p; with dt = 1,
+    tau = -G / (V_p D^-1).  RPIC keeps only skew(C) on the particle: the stress must still see
+    the full gradient (it once got skew(C), whose symmetric part is 0: no viscosity at all)."""
+    from taichi_apic.scene import schema as S
+    from taichi_apic.simulation import Simulation
+    res, eta, rho = 32, 3.0, 1000.0
+    dx = 1.0 / res
+    mat = S.Material(name="w", model="water", density=rho, bulk_modulus=1e4, viscosity=eta)
+    body = S.Body(shape="box", material="w", min=(8 * dx, 8 * dx), max=(24 * dx, 24 * dx), ppc=4,
+                  sampling="regular")
+    sc = S.Scene(name="shear", solver="mpm", dim=2, domain=S.Domain(size=(1.0, 1.0), resolution=res),
+                 gravity=(0.0, 0.0), materials=(mat,), bodies=(body,), transfer=S.Transfer(scheme=scheme))
+    A = np.array([[0.3, 0.8], [-0.2, -0.3]])
+    sim = Simulation(sc, precision="f64")
+    s = sim.solver
+    x = s.x.to_numpy()
+    s.v.from_numpy(x @ A.T)
+    sim.substep(0.0)
+    out = ti.Matrix.field(2, 2, ti.f64, s.n)
+    _stress_affine(s, out)
+    x = s.x.to_numpy()
+    inner = np.all((x > 12 * dx) & (x < 20 * dx), axis=1)
+    assert inner.sum() >= 100
+    V = s.m.to_numpy() / rho
+    tau = -out.to_numpy()[inner] / (V[inner, None, None] * s.D_inv)
+    np.testing.assert_allclose(tau, np.broadcast_to(eta * (A + A.T), tau.shape), rtol=0, atol=1e-9 * eta)
+
+
+def _viscous_box(eta, dt=None, res=24, scheme="apic"):
+    """MPM water (nu = eta / 1000) filling a closed slip box with a Taylor-Green vortex, no gravity."""
+    from taichi_apic.scene import schema as S
+    dx = 1.0 / res
+    mat = S.Material(name="w", model="water", density=1000.0, bulk_modulus=1e4, viscosity=eta)
+    body = S.Body(shape="box", material="w", min=(dx, dx), max=(1 - dx, 1 - dx), ppc=4, sampling="regular",
+                  velocity_field="taylor_green", field_speed=0.1)
+    return S.Scene(name="tg", solver="mpm", dim=2,
+                   domain=S.Domain(size=(1.0, 1.0), resolution=res, wall_cells=1),
+                   gravity=(0.0, 0.0), materials=(mat,), bodies=(body,), transfer=S.Transfer(scheme=scheme),
+                   time=S.Time(fps=24, dt=dt))
+
+
+def test_mpm_viscosity_bounds_the_time_step():
+    """Explicit viscosity is an explicit step of momentum diffusion, stable (von Neumann, 5-point
+    Laplacian) for dt <= dx^2 / (2 dim nu), the fluid solver's bound.  Here nu = 1 m^2/s makes
+    it 15 times tighter than the wave bound (c = 3.2 m/s): the adaptive dt must obey it, and
+    the vortex then only loses energy (viscosity cannot add any).  Without the bound the run
+    blew up in the first frame.  The bound is also about the true limit of MLS-MPM's viscous
+    operator, not a needlessly small one: a fixed dt of twice the bound blows up."""
+    from taichi_apic.simulation import Simulation
+    res, eta = 24, 1000.0
+    dx, nu = 1.0 / res, eta / 1000.0
+    bound = dx * dx / (2 * 2 * nu)
+    sim = Simulation(_viscous_box(eta, res=res))
+    assert sim.solver.stable_dt(0.5, 0.5, 1e-2) == pytest.approx(bound, rel=1e-12)
+    KE = [sim.diagnostics()["kinetic_energy"]]
+    for _ in range(2):
+        sim.advance_frame()
+        assert sim.last_dt <= bound * (1 + 1e-12)
+        KE.append(sim.diagnostics()["kinetic_energy"])
+    assert KE[2] < KE[1] < KE[0], KE
+    fast = Simulation(_viscous_box(eta, dt=2 * bound, res=res))
+    fast.advance_frame()
+    ke = fast.diagnostics()["kinetic_energy"]
+    assert not (ke < KE[0]), ke           # grows or turns non-finite

@@ -3,10 +3,11 @@
 Every model exposes:
 
 * ``kirchhoff(F, J, Jp, C)``: Kirchhoff stress tau = P F^T (what MLS-MPM scatters);
+  C is the full velocity gradient (read only where ``uses_velocity_gradient``);
 * ``energy(F, J, Jp)``: stored energy per unit reference volume (diagnostics);
 * ``plasticity(F, Jp)`` -> (F, Jp): return mapping, only where ``plastic``.
 
-``uses_F`` / ``uses_J`` / ``plastic`` say which particle state the model needs,
+``uses_F`` / ``uses_J`` / ``plastic`` / ``uses_velocity_gradient`` say which particle state the model needs,
 so the solver allocates and updates only that.
 """
 from taichi_apic.materials.elastic import FixedCorotated

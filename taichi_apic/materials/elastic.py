@@ -29,6 +29,7 @@ def corotated_energy(F, mu, lam, dim: ti.template(), real: ti.template()):
 class FixedCorotated:
     uses_F = True
     uses_J = False
+    uses_velocity_gradient = False
     plastic = False
     solid = True
 

@@ -14,6 +14,7 @@ from taichi_apic.materials.elastic import corotated_energy, corotated_tau
 class Snow:
     uses_F = True
     uses_J = False
+    uses_velocity_gradient = False
     plastic = True
     solid = True
 

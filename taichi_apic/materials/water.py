@@ -2,7 +2,9 @@
 
 Energy psi(J) = K/2 (J - 1)^2, so the Kirchhoff stress is
 tau = J psi'(J) I = K J (J - 1) I  (a pressure p = -K (J - 1)),
-plus an optional Newtonian viscous part tau_v = 2 eta J sym(grad v).
+plus an optional Newtonian viscous part tau_v = 2 eta J sym(grad v) = eta J (C + C^T),
+where C is the full velocity gradient (under RPIC not the particle's skew C_p: the
+solver keeps grad v apart for viscous water).
 Only J (volume ratio) is tracked: F's shear part means nothing in a fluid.
 """
 import taichi as ti
@@ -19,6 +21,7 @@ class Water:
         self.dim, self.real = dim, real
         self.K = float(spec.bulk_modulus)
         self.eta = float(spec.viscosity)
+        self.uses_velocity_gradient = self.eta > 0.0    # the solver must pass the full grad v
 
     @ti.func
     def kirchhoff(self, F, J, Jp, C):

@@ -61,6 +61,13 @@ class MPMSolver:
         self.uses_J = any(m.uses_J for m in self.models.values())
         self.plastic = any(m.plastic for m in self.models.values())
         self.max_wave_speed = max(scene.materials[k].wave_speed for k in used)
+        # viscous water reads the velocity gradient; RPIC stores only C's skew part, so the
+        # full grad v is kept apart for the stress (nothing extra for any other scene)
+        self.keep_grad_v = (scene.transfer.scheme == "rpic"
+                            and any(m.uses_velocity_gradient for m in self.models.values()))
+        # explicit viscosity: kinematic nu = eta / rho of the most diffusive viscous material
+        self.nu_max = max((float(scene.materials[k].viscosity) / self.rho[k] for k in used
+                           if self.models[k].uses_velocity_gradient), default=0.0)
 
         # -- particle state ---------------------------------------------------
         self.x = ti.Vector.field(dim, real, n)
@@ -71,6 +78,7 @@ class MPMSolver:
         self.F = ti.Matrix.field(dim, dim, real, n) if self.uses_F else None
         self.J = ti.field(real, n) if self.uses_J else None
         self.Jp = ti.field(real, n) if self.plastic else None
+        self.grad_v = ti.Matrix.field(dim, dim, real, n) if self.keep_grad_v else None
 
         # -- grid, stencil, transfer -----------------------------------------
         order = scene.transfer.order
@@ -128,6 +136,8 @@ class MPMSolver:
         self.m.from_numpy(s.mass.astype(self.x.to_numpy().dtype))
         self.mat.from_numpy(s.material.astype(np.int32))
         self.C.fill(0)
+        if self.grad_v is not None:
+            self.grad_v.fill(0)
         if self.F is not None:
             eye = np.broadcast_to(np.eye(dim), (self.n, dim, dim)).copy()
             self.F.from_numpy(eye.astype(self.x.to_numpy().dtype))
@@ -149,7 +159,10 @@ class MPMSolver:
     # ------------------------------------------------------------------ stages
     @ti.func
     def stress_affine(self, p, dt):
-        """G_p = -dt V0_p D^-1 tau_p, the MLS-MPM stress as an affine momentum."""
+        """G_p = -dt V0_p D^-1 tau_p, the MLS-MPM stress as an affine momentum.
+
+        The material gets the full velocity gradient of the last G2P: C_p, or under RPIC
+        (whose C_p is skew only) the ``grad_v`` kept for viscous materials."""
         F = ti.Matrix.identity(self.real, self.dim)
         J = ti.cast(1.0, self.real)
         Jp = ti.cast(1.0, self.real)
@@ -159,11 +172,14 @@ class MPMSolver:
             J = self.J[p]
         if ti.static(self.plastic):
             Jp = self.Jp[p]
+        grad_v = self.C[p]
+        if ti.static(self.keep_grad_v):
+            grad_v = self.grad_v[p]
         G = ti.Matrix.zero(self.real, self.dim, self.dim)
         for k in ti.static(self.mat_ids):
             if ti.static(self.single) or self.mat[p] == k:
                 model = self.models[k]
-                tau = model.kirchhoff(F, J, Jp, self.C[p])
+                tau = model.kirchhoff(F, J, Jp, grad_v)
                 G = (-dt * self.real(self.D_inv / self.rho[k]) * self.m[p]) * tau
         return G
 
@@ -270,6 +286,8 @@ class MPMSolver:
                     self.J[p] *= 1.0 + dt * grad_v.trace()
             self.v[p] = v_new
             self.C[p] = C_new
+            if ti.static(self.keep_grad_v):
+                self.grad_v[p] = grad_v
             x_new = ti.min(ti.max(self.x[p] + dt * v_new, lo), hi)
             self.x[p] = x_new
             ti.atomic_max(self.vmax2[None], v_new.norm_sqr())
@@ -343,7 +361,8 @@ class MPMSolver:
 
     def particle_fields(self):
         """Every per-particle field that exists (what sorting permutes and checkpoints keep)."""
-        return [f for f in (self.x, self.v, self.C, self.m, self.mat, self.F, self.J, self.Jp) if f is not None]
+        return [f for f in (self.x, self.v, self.C, self.m, self.mat, self.F, self.J, self.Jp, self.grad_v)
+                if f is not None]
 
     def checkpoint_fields(self):
         """name -> field: all state a substep carries over (what checkpoints store and restore).
@@ -354,7 +373,7 @@ class MPMSolver:
         The grid velocity is kept for inspection; nothing needs it on resume: P2G's
         accumulators are zero between substeps, and grid_update writes v (and FLIP's dv)
         before G2P reads them."""
-        out = {k: getattr(self, k) for k in ("x", "v", "C", "m", "mat", "F", "J", "Jp")
+        out = {k: getattr(self, k) for k in ("x", "v", "C", "m", "mat", "F", "J", "Jp", "grad_v")
                if getattr(self, k) is not None}
         out["vmax2"] = self.vmax2
         out["hmax"] = self.hmax          # snow's hardening: the next dt's wave bound reads it
@@ -372,6 +391,13 @@ class MPMSolver:
             a, b = getattr(self, name), getattr(other, name, None)
             if a is not None and b is not None:
                 a.copy_from(b)
+        if self.grad_v is None and getattr(other, "grad_v", None) is not None:
+            self.C.copy_from(other.grad_v)   # from RPIC's skew C: take the full gradient back
+        if self.grad_v is not None:
+            # RPIC viscous from another scheme: the full gradient is the other's own, or its C
+            # (PIC, FLIP and APIC keep the full gradient in C)
+            src = getattr(other, "grad_v", None)
+            self.grad_v.copy_from(src if src is not None else other.C)
         if self.binning is not None:
             self.binning.sort()
         self.measure_speed()
@@ -396,8 +422,13 @@ class MPMSolver:
         return float(self.vmax2[None]) ** 0.5
 
     def stable_dt(self, cfl, wave_cfl, max_dt):
-        """min(cfl dx / max|v|, wave_cfl dx / c_p, max_dt)."""
+        """min(cfl dx / max|v|, wave_cfl dx / c_p, dx^2 / (2 dim nu), max_dt).
+
+        The viscous bound is explicit diffusion's (as in the fluid solver): viscous water's
+        stress eta (C + C^T) is an explicit step of momentum diffusion with nu = eta / rho."""
         dt = max_dt
+        if self.nu_max > 0:
+            dt = min(dt, self.dx * self.dx / (2.0 * self.dim * self.nu_max))
         vm = self.max_speed()
         if vm > 0:
             dt = min(dt, cfl * self.dx / vm)
