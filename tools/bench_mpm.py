@@ -1,6 +1,6 @@
-"""Benchmark: our MLS-MPM solver against Taichi's bundled mpm88.py (2D) and mpm3d.py (3D).
+"""Benchmark: our MLS-MPM solver against Taichi's bundled mpm88.py (2D) and mpm3d.py (3D) and a Warp port.
 
-Both run the same configuration back to back in one invocation, each in a
+All run the same configuration back to back in one invocation, each in a
 fresh process (one ``ti.init`` per process): mpm88's 2D water (E = 400,
 p_vol = (dx/2)^2, rho = 1, gravity 9.8, 3-node separating walls, APIC) with
 8192 / 32768 / 131072 particles on 128 / 256 / 512 grids and dt = 2e-4 * 128 / n;
@@ -10,7 +10,40 @@ loop are changed).  Our solver gets the very same particles.  Compile time is
 excluded from the rates and reported apart.  Rates are M particle-substeps/s,
 medians of repeated timed runs.
 
-    python tools/bench_mpm.py [--arch cpu|cuda] [--repeats 5] [--sizes 2d:8192,...] [--markdown]
+Third column: ``tools/mpm_warp.py``, an independent port of the same algorithm
+to NVIDIA Warp (``pip install -e '.[bench]'``), on Warp's "cpu" device (which
+runs a kernel on one thread), same particles, same timing (first call excluded,
+``wp.synchronize`` after each timed run).  Without warp the column says so and
+the rest runs.  ``--validate`` checks the port instead of timing it: after
+``--validate-substeps`` (500 and 2000) substeps the mean and spread (standard deviation)
+of the particle cloud along each axis must be within ``--tolerance`` (1 %) of
+the bundled example's; ours is listed too (500 is still free fall in 2D, so
+2000, after the splash, is checked too).
+
+Fraction of the machine's floor (``tools/probe_floor.py``, run first in a
+fresh process: STREAM-triad GB/s and FMA GFLOP/s of Taichi kernels on all
+threads), for our solver:  rate x cost per particle-substep / floor, with this
+cost model of the algorithm (f32, 4 bytes a value; d = dimension, S = 3^d
+stencil nodes; not what any implementation's extra bookkeeping costs):
+
+* bytes, the least DRAM traffic: particle state x, v, C, J = 2d + d^2 + 1 values,
+  read by P2G, x and J read again and all of it written by G2P
+  (2 (2d + d^2 + 1) + d + 1 values); grid (v, m) touched on the active nodes
+  only, amortised at 4 particles per active node (the scenes' initial density):
+  clear (d+1), P2G write-back (d+1), update read (d+1) and write (d), G2P read (d)
+  = 5d + 3 values per node.  2D: 84 + 52/4 = 97 B; 3D: 144 + 72/4 = 162 B.
+  Stencil reads and writes are taken to hit the caches.
+* flops, counted from mpm88/mpm3d as written (a multiply-add is 2, a divide 1):
+  per P2G or G2P, stencil set-up 12d (x/dx, -0.5, fraction, 3 quadratic weights
+  of 3 flops per axis); P2G: stress 2, affine = stress I + m C d^2 + d, m v d, and per
+  node dpos 2d, weight d-1, affine @ dpos 2d^2 - d, + m v d, * weight d,
+  weight * m 1, scatter d+1; G2P per node: dpos 2d, weight d-1, v += w v_i 2d,
+  C += (4 w/dx^2) v_i dpos^T 1 + d + 2d^2, then x += dt v 2d, J *= 1 + dt tr C
+  d+2; grid: d+1 per active node.  2D: 205 + 212 + 1 = 418; 3D: 971 + 1019 + 1 = 1991.
+
+    python tools/bench_mpm.py [--arch cpu|cuda] [--repeats 5] [--substeps 200] [--sizes 2d:8192,3d:8192]
+                              [--only 2d|3d] [--rounds 1] [--no-warp] [--no-floor]
+    python tools/bench_mpm.py --validate [--validate-substeps 500,2000] [--tolerance 0.01]
 """
 import argparse
 import json
@@ -25,6 +58,7 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SIZES_2D = [(8192, 128), (32768, 256), (131072, 512)]
 SIZES_3D = [(8192, 32), (65536, 64)]
+PPC = 4                     # particles per active cell in these scenes (cost model)
 
 
 def example_path(name):
@@ -84,28 +118,24 @@ def time_steps(step, sync, substeps, repeats):
     return first, times
 
 
-def worker_bundled(dim, n, n_grid, arch, substeps, repeats):
+def worker_bundled(dim, n, n_grid, arch, p2g_mode=None):
+    """(step(k), sync, positions(), extra()) for the bundled example."""
     mod = load_example(dim, n, n_grid, arch)
     import taichi as ti
     x0, v0 = initial_particles(dim, n)
-    if dim == 2:
-        mod.x.from_numpy(x0.astype("float32"))
-        mod.v.from_numpy(v0.astype("float32"))
-        mod.J.fill(1)
-        sub = mod.substep
-    else:
-        mod.F_x.from_numpy(x0.astype("float32"))
-        mod.F_v.from_numpy(v0.astype("float32"))
-        mod.F_J.fill(1)
-        sub = mod.substep
+    x, v, J = (mod.x, mod.v, mod.J) if dim == 2 else (mod.F_x, mod.F_v, mod.F_J)
+    x.from_numpy(x0.astype("float32"))
+    v.from_numpy(v0.astype("float32"))
+    J.fill(1)
+    sub = mod.substep
 
     def step(k):
         for _ in range(k):
             sub()
-    return time_steps(step, ti.sync, substeps, repeats)
+    return step, ti.sync, x.to_numpy, dict
 
 
-def worker_ours(dim, n, n_grid, arch, substeps, repeats, p2g_mode):
+def worker_ours(dim, n, n_grid, arch, p2g_mode):
     sys.path.insert(0, ROOT)
     from taichi_apic import runtime
     runtime.init(arch, "f32")
@@ -134,34 +164,173 @@ def worker_ours(dim, n, n_grid, arch, substeps, repeats, p2g_mode):
     def step(k):
         for _ in range(k):
             sim.substep(dt)
-    first, times = time_steps(step, ti.sync, substeps, repeats)
-    return first, times, sim.solver.p2g_mode, getattr(sim.solver.binning, "sorts", 0)
+
+    def extra():
+        return {"mode": sim.solver.p2g_mode, "sorts": getattr(sim.solver.binning, "sorts", 0)}
+    return step, ti.sync, lambda: sim.particles()["x"], extra
+
+
+def worker_warp(dim, n, n_grid, arch, p2g_mode=None):
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import warp as wp
+    wp.config.quiet = True
+    from mpm_warp import WarpMPM
+    wp.set_module_options({"enable_backward": False}, module="mpm_warp")
+    x0, v0 = initial_particles(dim, n)
+    sim = WarpMPM(dim, n_grid, dt_for(dim, n_grid), x0, v0, device="cpu" if arch == "cpu" else "cuda")
+    return sim.run, sim.sync, sim.positions, dict
+
+
+WORKERS = {"bundled": worker_bundled, "ours": worker_ours, "warp": worker_warp}
 
 
 def run_worker(args):
     dim, n, n_grid = args.dim, args.n, args.grid
-    if args.worker == "bundled":
-        first, times = worker_bundled(dim, n, n_grid, args.arch, args.substeps, args.repeats)
-        extra = {}
-    else:
-        first, times, mode, sorts = worker_ours(dim, n, n_grid, args.arch, args.substeps, args.repeats,
-                                                args.p2g)
-        extra = {"mode": mode, "sorts": sorts}
+    step, sync, positions, extra = WORKERS[args.worker](dim, n, n_grid, args.arch, args.p2g)
+    if args.dump:                       # --validate: the particle cloud at each checkpoint
+        import numpy as np
+        done, clouds = 0, []
+        for c in sorted(int(t) for t in args.checkpoints.split(",")):
+            step(c - done)
+            sync()
+            done = c
+            clouds.append(np.asarray(positions(), dtype="float64"))
+        np.save(args.dump, np.stack(clouds))
+        print("RESULT " + json.dumps(dict(substeps=done)))
+        return
+    first, times = time_steps(step, sync, args.substeps, args.repeats)
     med = statistics.median(times)
     print("RESULT " + json.dumps(dict(rate=n * args.substeps / med / 1e6, first=first,
-                                      compile=max(0.0, first - med), **extra)))
+                                      compile=max(0.0, first - med), **extra())))
+
+
+# ------------------------------------------------------------------ cost model
+def bytes_per_particle_substep(dim, ppc=PPC):
+    """Least DRAM traffic of one particle-substep (f32): see the module docstring."""
+    state = dim + dim + dim * dim + 1            # x, v, C, J
+    particle = state + (dim + 1) + state         # P2G reads all; G2P reads x, J and writes all
+    node = (dim + 1) + (dim + 1) + (dim + 1) + dim + dim   # clear, P2G write-back, update r/w, G2P read
+    return 4.0 * (particle + node / ppc)
+
+
+def flops_per_particle_substep(dim, ppc=PPC):
+    """Flops of one particle-substep as mpm88/mpm3d write the algorithm: see the module docstring."""
+    S = 3 ** dim
+    front = dim + dim + dim + 9 * dim            # x/dx, -0.5, fx, three quadratic weights per axis
+    p2g_node = 2 * dim + (dim - 1) + (2 * dim * dim - dim) + dim + dim + 1 + (dim + 1)
+    p2g = front + 2 + (dim * dim + dim) + dim + S * p2g_node
+    g2p_node = 2 * dim + (dim - 1) + 2 * dim + (1 + dim + 2 * dim * dim)
+    g2p = front + S * g2p_node + 2 * dim + (dim + 2)
+    grid = (dim + 1) / ppc                       # momentum / mass, gravity, per active node
+    return p2g + g2p + grid
 
 
 # ------------------------------------------------------------------ driver
-def spawn(kind, dim, n, n_grid, a, p2g="default"):
+def warp_available():
+    import importlib.util
+    return importlib.util.find_spec("warp") is not None
+
+
+def spawn(kind, dim, n, n_grid, a, p2g="default", dump=None, checkpoints=None):
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", kind, "--dim", str(dim), "--n", str(n),
            "--grid", str(n_grid), "--arch", a.arch, "--repeats", str(a.repeats),
            "--substeps", str(a.substeps), "--p2g", p2g]
+    if dump:
+        cmd += ["--dump", dump, "--checkpoints", checkpoints]
     out = subprocess.run(cmd, capture_output=True, text=True)
     for line in out.stdout.splitlines():
         if line.startswith("RESULT "):
             return json.loads(line[7:])
     raise RuntimeError(f"{kind} {dim}D n={n} failed:\n{out.stdout[-2000:]}\n{out.stderr[-4000:]}")
+
+
+def measure_floor(arch):
+    cmd = [sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)), "probe_floor.py"),
+           "--arch", arch, "--json"]
+    out = subprocess.run(cmd, capture_output=True, text=True)
+    for line in out.stdout.splitlines():
+        if line.startswith("FLOOR "):
+            return json.loads(line[6:])
+    raise RuntimeError(f"probe_floor.py failed:\n{out.stdout[-2000:]}\n{out.stderr[-4000:]}")
+
+
+def parse_sizes(text):
+    """``2d:8192,3d:65536`` (grid as mpm88 / mpm3d pair it) or ``2d:8192/128``."""
+    sizes = []
+    for item in text.split(","):
+        d, spec = item.strip().lower().split(":")
+        dim = int(d.rstrip("d"))
+        if "/" in spec:
+            n, g = (int(t) for t in spec.split("/"))
+        else:
+            n = int(spec)
+            g = round((2 * n) ** 0.5) if dim == 2 else round((4 * n) ** (1 / 3))
+        sizes.append((dim, n, g))
+    return sizes
+
+
+def cloud_stats(x):
+    """Mean and spread (standard deviation) of the particle cloud along each axis."""
+    return x.mean(0), x.std(0)
+
+
+def validate(a, sizes):
+    """Same particles; the clouds of warp and ours after each checkpoint against the bundled one."""
+    import numpy as np
+    kinds = ["bundled", "ours"] + (["warp"] if warp_available() else [])
+    checkpoints = sorted(int(t) for t in a.validate_substeps.split(","))
+    print(f"# validation: particle cloud after {', '.join(map(str, checkpoints))} substeps, relative to the "
+          f"bundled example (tolerance {a.tolerance:.0%} on each axis' mean and spread); y is height")
+    print("| case | particles / grid | substeps | solver | mean x, y[, z] | spread x, y[, z] | worst rel. diff | "
+          "rms distance to its bundled twin (dx) | ok |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    ok_all = True
+    fmt = lambda v: ", ".join(f"{t:.4f}" for t in v)
+    with tempfile.TemporaryDirectory() as tmp:
+        for dim, n, g in sizes:
+            clouds = {}
+            name = "mpm88" if dim == 2 else "mpm3d"
+            for kind in kinds:
+                path = os.path.join(tmp, f"{kind}_{dim}_{n}.npy")
+                try:
+                    spawn(kind, dim, n, g, a, dump=path, checkpoints=",".join(map(str, checkpoints)))
+                except RuntimeError as e:
+                    if kind == "bundled":
+                        raise
+                    print(e, file=sys.stderr)
+                    print(f"| {name} {dim}D | {n} / {g}^{dim} | — | {kind} | failed (see stderr) | | | | "
+                          f"{'NO' if kind == 'warp' else '—'} |", flush=True)
+                    ok_all &= kind != "warp"
+                    continue
+                clouds[kind] = np.load(path)
+            for ci, c in enumerate(checkpoints):
+                ref = clouds["bundled"][ci]
+                ref_mean, ref_std = cloud_stats(ref)
+                for kind in clouds:
+                    x = clouds[kind][ci]
+                    mean, std = cloud_stats(x)
+                    diff = max(np.max(np.abs(mean - ref_mean) / np.abs(ref_mean)),
+                               np.max(np.abs(std - ref_std) / ref_std))
+                    ok = bool(diff <= a.tolerance)
+                    if kind == "warp":  # the check is on the Warp port; ours is listed alongside
+                        ok_all &= ok
+                    if kind == "bundled":
+                        rel, rms, verdict = "—", "—", "ref"
+                    else:
+                        rel, verdict = f"{diff:.2%}", "yes" if ok else "NO"
+                        # the same particle order: distance of each particle to its bundled twin
+                        rms = ("n/a (sorted by cell)" if kind == "ours" else
+                               f"{np.sqrt(np.mean(np.sum((x - ref) ** 2, axis=1))) * g:.3g}")
+                    print(f"| {name} {dim}D | {n} / {g}^{dim} | {c} | {kind} | {fmt(mean)} | {fmt(std)} | {rel} | "
+                          f"{rms} | {verdict} |", flush=True)
+    if "warp" not in kinds:
+        print(f"warp: {WARP_MISSING}")
+        return 0
+    print("warp port: " + ("matches the bundled example" if ok_all else "DOES NOT match the bundled example"))
+    return 0 if ok_all else 1
+
+
+WARP_MISSING = "not installed (pip install -e '.[bench]')"
 
 
 def main():
@@ -170,34 +339,82 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--substeps", type=int, default=200)
     ap.add_argument("--only", choices=["2d", "3d"], help="one dimension only")
-    ap.add_argument("--rounds", type=int, default=1, help="alternate bundled/ours this many times per size")
-    ap.add_argument("--worker", choices=["bundled", "ours"])
+    ap.add_argument("--sizes", help="e.g. 2d:8192,3d:8192 (default: the sizes in the docstring)")
+    ap.add_argument("--rounds", type=int, default=1, help="alternate bundled/warp/ours this many times per size")
+    ap.add_argument("--no-warp", action="store_true", help="skip the Warp column")
+    ap.add_argument("--no-floor", action="store_true", help="skip the machine-floor probe and its columns")
+    ap.add_argument("--validate", action="store_true",
+                    help="check the Warp port (and ours) against the bundled example instead of timing")
+    ap.add_argument("--validate-substeps", default="500,2000",
+                    help="--validate: checkpoints, comma-separated (2D water reaches the floor after ~650)")
+    ap.add_argument("--tolerance", type=float, default=0.01, help="--validate: largest relative difference")
+    ap.add_argument("--worker", choices=["bundled", "ours", "warp"])
     ap.add_argument("--dim", type=int)
     ap.add_argument("--n", type=int)
     ap.add_argument("--grid", type=int)
     ap.add_argument("--p2g", default="default")
+    ap.add_argument("--dump", help="worker: save positions at --checkpoints here (.npy) instead of timing")
+    ap.add_argument("--checkpoints", default="500")
     a = ap.parse_args()
     if a.worker:
         return run_worker(a)
-    sizes = [(2, n, g) for n, g in SIZES_2D] + [(3, n, g) for n, g in SIZES_3D]
+    if a.sizes:
+        sizes = parse_sizes(a.sizes)
+    else:
+        sizes = [(2, n, g) for n, g in SIZES_2D] + [(3, n, g) for n, g in SIZES_3D]
+        if a.validate:
+            sizes = [(2,) + SIZES_2D[0], (3,) + SIZES_3D[0]]
     if a.only:
         sizes = [s for s in sizes if s[0] == int(a.only[0])]
+    if a.validate:
+        sys.exit(validate(a, sizes))
     threads = os.cpu_count()
+    use_warp = not a.no_warp and warp_available()
+    floor = None if a.no_floor else measure_floor(a.arch)
     print(f"# MLS-MPM benchmark, arch={a.arch}, {threads} CPU threads, {a.substeps} substeps x {a.repeats} repeats, "
           f"medians, M particle-substeps/s")
-    print("| case | particles / grid | bundled example | taichi_apic | ratio | our P2G | compile bundled / ours (s) |")
-    print("|---|---|---|---|---|---|---|")
+    if floor:
+        print(f"# floor (tools/probe_floor.py): {floor['bandwidth_gbs']:.1f} GB/s STREAM triad, "
+              f"{floor['gflops']:.1f} GFLOP/s f32 FMA; cost model: "
+              + ", ".join(f"{d}D {bytes_per_particle_substep(d):.0f} B and {flops_per_particle_substep(d):.0f} flop"
+                          for d in sorted({s[0] for s in sizes})) + " per particle-substep")
+    wdev = "cpu, 1 thread" if a.arch == "cpu" else "cuda"
+    print(f"| case | particles / grid | bundled example | warp ({wdev}) | taichi_apic | ours / bundled | "
+          f"ours / warp | our P2G | % of bandwidth floor | % of flop floor | compile bundled / warp / ours (s) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for dim, n, g in sizes:
-        b_rates, o_rates, o = [], [], None
-        for _ in range(a.rounds):
-            b = spawn("bundled", dim, n, g, a)
-            o = spawn("ours", dim, n, g, a)
-            b_rates.append(b["rate"])
-            o_rates.append(o["rate"])
-        br, orr = statistics.median(b_rates), statistics.median(o_rates)
+        b_rates, w_rates, o_rates, o, w = [], [], [], None, None
         name = "mpm88" if dim == 2 else "mpm3d"
-        print(f"| {name} {dim}D | {n} / {g}^{dim} | {br:.2f} | {orr:.2f} | {orr / br:.2f}x | {o['mode']} "
-              f"({o['sorts']} sorts) | {b['compile']:.1f} / {o['compile']:.1f} |", flush=True)
+        try:
+            for _ in range(a.rounds):
+                b = spawn("bundled", dim, n, g, a)
+                b_rates.append(b["rate"])
+                if use_warp:
+                    w = spawn("warp", dim, n, g, a)
+                    w_rates.append(w["rate"])
+                o = spawn("ours", dim, n, g, a)
+                o_rates.append(o["rate"])
+        except RuntimeError as e:       # one broken worker: say so, go on with the next case
+            print(e, file=sys.stderr)
+            print(f"| {name} {dim}D | {n} / {g}^{dim} | failed: {str(e).splitlines()[0]} (details on stderr) |",
+                  flush=True)
+            continue
+        br, orr = statistics.median(b_rates), statistics.median(o_rates)
+        if use_warp:
+            wr = statistics.median(w_rates)
+            w_cell, w_ratio, w_comp = f"{wr:.2f}", f"{orr / wr:.2f}x", f"{w['compile']:.1f}"
+        else:
+            w_cell = "skipped (--no-warp)" if a.no_warp else WARP_MISSING
+            w_ratio, w_comp = "—", "—"
+        if floor:
+            bw = orr * 1e6 * bytes_per_particle_substep(dim) / (floor["bandwidth_gbs"] * 1e9)
+            fl = orr * 1e6 * flops_per_particle_substep(dim) / (floor["gflops"] * 1e9)
+            bw_cell, fl_cell = f"{bw:.1%}", f"{fl:.1%}"
+        else:
+            bw_cell = fl_cell = "—"
+        print(f"| {name} {dim}D | {n} / {g}^{dim} | {br:.2f} | {w_cell} | {orr:.2f} | {orr / br:.2f}x | {w_ratio} | "
+              f"{o['mode']} ({o['sorts']} sorts) | {bw_cell} | {fl_cell} | "
+              f"{b['compile']:.1f} / {w_comp} / {o['compile']:.1f} |", flush=True)
 
 
 if __name__ == "__main__":
