@@ -8,14 +8,27 @@ B_p = C_p D_p the particle carries, besides x_p x m_p v_p,
 
 which only exists for schemes whose particles carry C (APIC, RPIC); with it,
 P2G/G2P round trips conserve total angular momentum to round-off.
+
+D_p is per channel: row a of B_p is (D_ap c_ap)^T with the inertia tensor
+D_ap = sum_i w_aip (x_ai - x_p)(x_ai - x_p)^T of component a's samples.  For
+quadratic and cubic B-splines every D_ap is dx^2/4 I or dx^2/3 I, so B_p = C_p D;
+linear weights (the MAC fluid's order 1) have D_ap = diag(f_d (1 - f_d)) dx^2,
+f the particle's fractional offset from channel a's samples, computed here.
+
+``affine_kinetic_energy`` is the energy of the affine part of the particles'
+velocity field, 1/2 sum_p m_p sum_a c_ap . D_ap c_ap = 1/2 sum_p m_p tr(C_p D_p C_p^T)
+(what P2G puts on the grid beyond 1/2 m_p |v_p|^2: the cross term vanishes because
+sum_i w_ip (x_i - x_p) = 0); 0 for PIC and FLIP, whose particles carry no C.
 """
 
 import math
 
 import taichi as ti
 
+from taichi_apic.stencil import BSpline
+
 COLUMNS = ["frame", "time", "dt", "substeps", "mass", "momentum_x", "momentum_y", "momentum_z",
-           "angular_momentum", "kinetic_energy", "elastic_energy", "potential_energy",
+           "angular_momentum", "kinetic_energy", "affine_kinetic_energy", "elastic_energy", "potential_energy",
            "max_speed", "cfl", "nonfinite", "wall_s",
            # fluid solver only (empty for MPM): the last pressure solve of the frame
            "pressure_iters", "pressure_residual", "pressure_seconds", "max_divergence",
@@ -39,6 +52,7 @@ class Diagnostics:
         self.P = ti.Vector.field(self.dim, ti.f64, ())
         self.L = ti.Vector.field(nL, ti.f64, ())
         self.KE = ti.field(ti.f64, ())
+        self.KEa = ti.field(ti.f64, ())
         self.EE = ti.field(ti.f64, ())
         self.PE = ti.field(ti.f64, ())
         self.vmax = ti.field(ti.f64, ())
@@ -46,6 +60,13 @@ class Diagnostics:
         self.has_energy = hasattr(solver, "elastic_energy_density")
         # a solver with emitters / sinks: only its first n_active particles are live
         self.dynamic = getattr(solver, "n_active", None) is not None
+        # the channels' sample offsets and an f64 copy of the solver's stencil, for D_ap where
+        # it is not a constant (linear weights)
+        stencil = solver.transfer.stencil
+        self.constant_D = stencil.has_constant_D
+        self.stencil = BSpline(stencil.order, self.dim, ti.f64)
+        self.channels = [(tuple(g.offset), tuple(g.components)) for g in solver.transfer.layout.groups]
+        self.dx = float(solver.dx)
 
     @ti.kernel
     def reduce(self):
@@ -54,6 +75,7 @@ class Diagnostics:
         self.P[None] = ti.zero(self.P[None])
         self.L[None] = ti.zero(self.L[None])
         self.KE[None] = 0
+        self.KEa[None] = 0
         self.EE[None] = 0
         self.PE[None] = 0
         self.vmax[None] = 0
@@ -77,7 +99,10 @@ class Diagnostics:
         self.KE[None] += 0.5 * m * v.norm_sqr()
         self.PE[None] += -m * g.dot(x)
         ti.atomic_max(self.vmax[None], v.norm())
-        B = s.C[p].cast(ti.f64) * ti.f64(self.D)
+        C = s.C[p].cast(ti.f64)
+        B = self.inertia_product(x, C)
+        if ti.static(self.affine):
+            self.KEa[None] += 0.5 * m * (C * B).sum()
         if ti.static(self.dim == 2):
             Lp = m * (x[0] * v[1] - x[1] * v[0])
             if ti.static(self.affine):
@@ -91,9 +116,30 @@ class Diagnostics:
         if ti.static(self.has_energy):
             self.EE[None] += ti.cast(s.elastic_energy_density(p), ti.f64)
         # non-finite particle state: x, v or C holds a NaN or inf
-        q = x.norm_sqr() + v.norm_sqr() + B.norm_sqr()
+        q = x.norm_sqr() + v.norm_sqr() + C.norm_sqr()
         if not (q < ti.math.inf):
             self.bad[None] += 1
+
+    @ti.func
+    def inertia_product(self, x, C):
+        """B_p: row a is (D_ap c_ap)^T, c_ap = row a of C_p (see the module docstring)."""
+        B = C * ti.f64(self.D)
+        if ti.static(not self.constant_D):
+            for k in ti.static(range(len(self.channels))):
+                X = x * ti.f64(1.0 / self.dx) - ti.Vector([ti.f64(o) for o in ti.static(self.channels[k][0])])
+                base, fx = self.stencil.base_fx(X)
+                w = self.stencil.weights(fx)
+                Da = ti.Matrix.zero(ti.f64, self.dim, self.dim)
+                for off in ti.static(self.stencil.offsets()):
+                    r = (off.cast(ti.f64) - fx) * ti.f64(self.dx)
+                    Da += self.stencil.weight(w, off) * r.outer_product(r)
+                for a in ti.static(self.channels[k][1]):
+                    for d in ti.static(range(self.dim)):
+                        acc = ti.f64(0.0)
+                        for e in ti.static(range(self.dim)):
+                            acc += Da[d, e] * C[a, e]
+                        B[a, d] = acc
+        return B
 
     def row(self, frame, time, dt, substeps, wall_s):
         self.reduce()
@@ -105,7 +151,8 @@ class Diagnostics:
         return {"frame": frame, "time": time, "dt": dt, "substeps": substeps,
                 "mass": float(self.mass[None]), "momentum_x": float(P[0]), "momentum_y": float(P[1]),
                 "momentum_z": float(P[2]), "angular_momentum": L,
-                "kinetic_energy": float(self.KE[None]), "elastic_energy": float(self.EE[None]),
+                "kinetic_energy": float(self.KE[None]), "affine_kinetic_energy": float(self.KEa[None]),
+                "elastic_energy": float(self.EE[None]),
                 "potential_energy": float(self.PE[None]), "max_speed": vmax,
                 "cfl": vmax * dt / self.s.dx, "nonfinite": int(self.bad[None]), "wall_s": wall_s,
                 **self.fluid_columns()}
