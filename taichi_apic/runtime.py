@@ -10,6 +10,7 @@ import ast
 import atexit
 import functools
 import os
+import textwrap
 
 import taichi as ti
 
@@ -58,6 +59,15 @@ def _lean_source_positions():
             cached = functools.lru_cache(maxsize=None)(read)
             cached._lean = True
             setattr(ki, name, cached)
+    # ... and re-flowed line by line through textwrap at each of those call sites
+    if not isinstance(getattr(ki, "textwrap", None), _MemoTextwrap):
+        ki.textwrap = _MemoTextwrap()
+
+
+class _MemoTextwrap:
+    """``textwrap.fill`` / ``dedent`` with their results kept: pure functions of their text."""
+    fill = staticmethod(functools.lru_cache(maxsize=None)(textwrap.fill))
+    dedent = staticmethod(functools.lru_cache(maxsize=None)(textwrap.dedent))
 
 
 def real(precision: str):

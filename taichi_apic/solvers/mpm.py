@@ -117,7 +117,8 @@ class MPMSolver:
             if SlabBinning.fits(self):
                 self.binning = SlabBinning(self)
                 self.binned = True
-                self.G = ti.Matrix.field(dim, dim, real, n)
+                if dim == 3 and self.uses_F:
+                    self.G = ti.Matrix.field(dim, dim, real, n)
             else:
                 self.p2g_mode = "atomic"
                 self.transfer.atomic = True
@@ -186,7 +187,7 @@ class MPMSolver:
     @ti.func
     def p2g_particle(self, p, dt):
         G = ti.Matrix.zero(self.real, self.dim, self.dim)
-        if ti.static(self.binned):
+        if ti.static(self.G is not None):
             G = self.G[p]
         else:
             G = self.stress_affine(p, dt)
@@ -196,12 +197,14 @@ class MPMSolver:
     def p2g_body(self, dt):
         """Scatter momentum, mass and MLS stress of every particle.
 
-        Binned: the stress is one pass of its own into ``G``, so that the scatter, which
-        the two slab colours each inline, carries no copy of the material's stress (in 3D
-        a polar decomposition: compiling it twice was most of a cold start)."""
+        Binned 3D solids: the stress is one pass of its own into ``G``, so that the scatter,
+        which the two slab colours each inline, carries no copy of the material's stress (a
+        3D polar decomposition: compiling it twice was most of a cold 3D start).  In 2D, and
+        for water's cheap stress, the scatter computes it inline and saves the pass."""
         if ti.static(self.binned):
-            for p in self.x:
-                self.G[p] = self.stress_affine(p, dt)
+            if ti.static(self.G is not None):
+                for p in self.x:
+                    self.G[p] = self.stress_affine(p, dt)
             self.binning.scatter(dt)
         else:
             for p in self.x:

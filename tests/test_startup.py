@@ -1,0 +1,74 @@
+"""Warm starts: a second process compiles no kernel of a scene the first process ran.
+
+Taichi writes its offline kernel cache when its program is finalized; the runtime
+finalizes at exit on every path (done, guard stop, interrupt, bad input after
+``ti.init``).  Each test runs real CLI processes against an empty cache folder of
+its own and reads Taichi's own debug log: ``compile_and_cache_kernel`` is logged
+for every kernel compiled, ``... from cache (`` for every kernel loaded from disk.
+"""
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def cli(args, cache, debug=True):
+    env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(cache))
+    if debug:
+        env["TI_LOG_LEVEL"] = "debug"
+    p = subprocess.run([sys.executable, "-m", "taichi_apic"] + args, cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=300)
+    log = p.stdout + p.stderr
+    return p.returncode, log, len(re.findall(r"compile_and_cache_kernel", log)), len(re.findall(r"from cache \(", log))
+
+
+def run_args(scene, out, *extra):
+    return ["run", os.path.join(ROOT, "scenes", scene), "--frames", "2", "--grid", "16", "--res", "32x32",
+            "--video", "none", "--out", str(out), "--overwrite", *extra]
+
+
+@pytest.mark.parametrize("scene", ["jelly_drop_2d.toml", "jelly_3d.toml", "dam_break_2d.toml"])
+def test_second_process_compiles_no_kernel(scene, tmp_path):
+    cache = tmp_path / "cache"
+    rc, log, compiled, cached = cli(run_args(scene, tmp_path / "a"), cache)
+    assert rc == 0, log[-2000:]
+    assert compiled > 10 and cached == 0, (compiled, cached)
+    assert "kernels: compiling" in log
+    rc, log, compiled2, cached2 = cli(run_args(scene, tmp_path / "b"), cache)
+    assert rc == 0, log[-2000:]
+    assert compiled2 == 0, [ln for ln in log.splitlines() if "compile_and_cache_kernel" in ln][:5]
+    assert cached2 >= compiled, (cached2, compiled)
+    assert "kernels: loading from Taichi's cache" in log
+
+
+def test_interrupted_run_writes_the_cache(tmp_path):
+    """Ctrl-C (SIGINT) mid-run: exit 130, and the kernels compiled until then are on disk,
+    so the next run loads them instead of compiling them again."""
+    cache = tmp_path / "cache"
+    out = tmp_path / "run"
+    env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(cache))
+    cmd = [sys.executable, "-m", "taichi_apic"] + run_args("jelly_drop_2d.toml", out)
+    cmd[cmd.index("--frames") + 1] = "400"
+    p = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    try:
+        while time.time() < deadline and p.poll() is None:
+            if (out / "frames" / "00002.png").exists():
+                break
+            time.sleep(0.05)
+        p.send_signal(signal.SIGINT)
+        rc = p.wait(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert rc == 130
+    assert any(files for _, _, files in os.walk(cache)), "the interrupted run wrote no cache"
+    rc, log, compiled, cached = cli(run_args("jelly_drop_2d.toml", tmp_path / "b"), cache)
+    assert rc == 0, log[-2000:]
+    assert cached > 10 and compiled == 0, (compiled, cached)
