@@ -23,7 +23,8 @@ import time
 
 def probe(arch="cpu", mb=256, repeats=7, iters=4096, lanes_total=1 << 16):
     import taichi as ti
-    ti.init(arch=getattr(ti, arch), default_fp=ti.f32, offline_cache=False, log_level=ti.WARN)
+    ti.init(arch=getattr(ti, arch), default_fp=ti.f32, offline_cache=False, log_level=ti.WARN,
+            unrolling_limit=0)     # the W = 128 sum unrolls on purpose
     n = mb * (1 << 20) // 4
     a = ti.field(ti.f32, n)
     b = ti.field(ti.f32, n)
