@@ -54,15 +54,49 @@ def test_absent_effects_are_not_compiled_or_launched():
 
 
 def test_gravity_and_colliders_are_compiled_out():
-    """Without gravity or colliders, a body at rest stays exactly at rest: no force term is there."""
-    disk = Simulation(scene("rotating_disk_2d.toml"), p2g_mode="atomic")
-    assert not disk.solver.has_gravity and disk.solver.colliders == []
-    disk.solver.v.fill(0)
-    disk.solver.measure_speed()
-    x0 = disk.solver.x.to_numpy()
-    disk.advance_frame()
-    assert abs(disk.solver.v.to_numpy()).max() == 0.0
-    assert (disk.solver.x.to_numpy() == x0).all()
+    """A scene without gravity compiles no gravity term.  The kernel would read the solver's
+    ``gravity`` at compile time, so we set it to -9.81 m/s^2 after the plan said 'no gravity':
+    a body at rest must stay exactly at rest (no term is there to read it).  The control run,
+    the same scene with the gravity branch switched on, falls by g t to round-off, which shows
+    the test would see a gravity term if one were compiled in.  No collider is built either."""
+    rest = {}
+    for compiled in (False, True):
+        disk = Simulation(scene("rotating_disk_2d.toml"), p2g_mode="atomic")
+        s = disk.solver
+        assert not disk.plan.has_gravity and not s.has_gravity and s.colliders == []
+        assert "gravity" not in disk.plan.describe() and "collider" not in disk.plan.describe()
+        s.gravity = (0.0, -9.81)            # before the first launch: what a compiled term would use
+        s.has_gravity = compiled
+        s.v.fill(0)
+        s.measure_speed()
+        x0 = s.x.to_numpy()
+        disk.advance_frame()
+        rest[compiled] = (s.v.to_numpy(), s.x.to_numpy() - x0, disk.t)
+    v, dx, _ = rest[False]
+    assert abs(v).max() == 0.0 and abs(dx).max() == 0.0
+    v, dx, t = rest[True]
+    np.testing.assert_allclose(v[:, 1], -9.81 * t, rtol=1e-4)
+    assert abs(v[:, 0]).max() < 1e-6
+
+
+def test_plan_matches_solver_stages():
+    """The plan ``taichi-apic check`` prints names the stage kernels the solver runs, in order
+    (unfused), for MPM (elastic, snow, water, viscous water) and the fluid (inviscid, viscous,
+    emitters and sinks).  Binned MPM P2G adds a host-side re-sort, which is not a kernel stage."""
+    from dataclasses import replace
+    cases = ["jelly_drop_2d.toml", "snowball_2d.toml", "mpm_dam_break_2d.toml", "default.toml",
+             "dam_break_2d.toml", "fountain_2d.toml", "validation/taylor_green_viscous.toml"]
+    seen = set()
+    for name in cases:
+        sc = scene(name)
+        if name == "mpm_dam_break_2d.toml":        # MPM water with viscosity
+            mats = tuple(replace(m, viscosity=1e-3) if m.model == "water" else m for m in sc.materials)
+            sc = replace(sc, materials=mats)
+        sim = Simulation(sc, p2g_mode="binned" if name == "default.toml" else "atomic", fused=False)
+        solver_stages = [n for n, _ in sim.solver.stage_calls(fused=False) if n != "rebin"]
+        assert sim.plan.stage_names() == solver_stages, (name, sim.plan.stage_names(), solver_stages)
+        seen.update(solver_stages)
+    assert {"plasticity", "viscosity", "emit", "sink", "project"} <= seen
 
 
 def test_binned_p2g_matches_atomic_p2g():

@@ -13,7 +13,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def test_pause_reset_cycle_pull_quit():
     scene = apply_overrides(load_scene(os.path.join(ROOT, "scenes", "rotating_disk_2d.toml")), grid=24)
     pg = Playground(Simulation(scene), renderer=None)
-    assert [n for n, _ in pg.sim.calls][-1] == "pull" or "pull" in [n for n, _ in pg.sim.calls]
+    # the pull is a grid stage: after the grid update has formed v_i, before G2P reads it
+    names = [n for n, _ in pg.sim.calls]
+    assert names.count("pull") == 1
+    assert names[names.index("pull") - 1:names.index("pull") + 2] == ["grid_update", "pull", "g2p"], names
 
     pg.handle("press", "space")
     assert pg.paused
@@ -46,7 +49,8 @@ def test_pause_reset_cycle_pull_quit():
     pg.handle("press", "t")
     assert pg.sim.scene.transfer.scheme == "rpic"
     np.testing.assert_array_equal(np.sort(pg.sim.solver.x.to_numpy(), axis=0), np.sort(before, axis=0))
-    assert pg.sim.t == t_before and "pull" in [n for n, _ in pg.sim.calls]
+    names = [n for n, _ in pg.sim.calls]
+    assert pg.sim.t == t_before and names[names.index("pull") - 1:names.index("pull") + 2] == ["grid_update", "pull", "g2p"]
 
     # reset: back to the seeded state at t = 0
     pg.handle("press", "r")
