@@ -112,12 +112,14 @@ class MPMSolver:
         self.binning = None
         self.binned = False
         self.G = None                             # binned P2G: per-particle stress affine momentum
+        self.stress_pass = False                  # ... computed in a pass of its own (3D solids)
         if p2g_mode == "binned":
             from taichi_apic.solvers.binning import SlabBinning
             if SlabBinning.fits(self):
                 self.binning = SlabBinning(self)
                 self.binned = True
                 if dim == 3 and self.uses_F:
+                    self.stress_pass = True
                     self.G = ti.Matrix.field(dim, dim, real, n)
             else:
                 self.p2g_mode = "atomic"
@@ -187,7 +189,7 @@ class MPMSolver:
     @ti.func
     def p2g_particle(self, p, dt):
         G = ti.Matrix.zero(self.real, self.dim, self.dim)
-        if ti.static(self.G is not None):
+        if ti.static(self.stress_pass):
             G = self.G[p]
         else:
             G = self.stress_affine(p, dt)
@@ -202,7 +204,7 @@ class MPMSolver:
         3D polar decomposition: compiling it twice was most of a cold 3D start).  In 2D, and
         for water's cheap stress, the scatter computes it inline and saves the pass."""
         if ti.static(self.binned):
-            if ti.static(self.G is not None):
+            if ti.static(self.stress_pass):
                 for p in self.x:
                     self.G[p] = self.stress_affine(p, dt)
             self.binning.scatter(dt)
