@@ -13,6 +13,12 @@ read.  Three checks:
                  by construction there; the check costs nothing extra.)
 * ``dt``         the adaptive dt collapsed (a speed so large that a frame would need
                  more than ``simulation.MAX_SUBSTEPS`` substeps): the frame is cut short.
+* ``snow``       a snow element was inverted (det F_E <= 0) in a return mapping, or its
+                 hardening exp(xi (1 - J_p)) reached the cap that keeps the stress finite
+                 (``materials.snow``), or J_p <= 0: the run has left the snow model.  The
+                 return mapping counts both on the device every substep, so an inversion
+                 that recovers within the frame is still reported; when another check
+                 fails in the same frame its message says so too.
 * ``energy``     the total energy E = kinetic + elastic + potential rose, within
                  one frame, by more than ``energy_jump`` (default 0.25) times the
                  energy the scene has to spend, ``A = E - E_floor`` (E_floor: the
@@ -25,6 +31,14 @@ read.  Three checks:
                  Emitters add energy on purpose: the energy they put in during the
                  frame (the row's ``emitted_energy``, cumulative) is subtracted
                  from the rise first, and counts as energy the scene has to spend.
+* ``energy_budget``  a slow blow-up, which never jumps a quarter in one frame: E rose
+                 above all the energy the scene was ever given, the initial E0 plus what
+                 emitters brought in (``emitted_energy``) plus what gravity could still
+                 supply by deleting particles below the potential's zero (the floor energy
+                 of the largest mass seen; 0 when g points at a wall through the origin),
+                 by more than ``energy_budget`` (default 0.25) times what the scene has to
+                 spend, ``scale(E0 + emitted)``.  Gravity's work on the particles is in E
+                 already (potential energy), so a passive scene never gets near it.
 
 The same scan gives the worst particle (the first non-finite one, the one
 farthest outside, or the fastest one for an energy jump), its material, and
@@ -52,8 +66,9 @@ from typing import Optional
 
 import taichi as ti
 
-CHECKS = ("nonfinite", "outside", "dt", "energy")
+CHECKS = ("nonfinite", "outside", "dt", "snow", "energy", "energy_budget")
 DEFAULT_ENERGY_JUMP = 0.25
+DEFAULT_ENERGY_BUDGET = 0.25
 
 
 def _is_matrix(f) -> bool:
@@ -99,6 +114,11 @@ class ParticleScan:
         self.Jw = ti.Vector.field(2, ti.f64, ())       # min, max of J over water
         self.n_solid = ti.field(ti.i32, ())
         self.n_water = ti.field(ti.i32, ())
+        self.n_inverted = ti.field(ti.i32, ())          # solids with det F_E <= 0 now
+        self.first_inverted = ti.field(ti.i32, ())
+        self.n_Jp_bad = ti.field(ti.i32, ())            # J_p <= 0 (the snow model cannot hold it)
+        self.Jp_min = ti.field(ti.f64, ())
+        self.lowest_Jp = ti.field(ti.i32, ())
 
     @ti.func
     def particle_nonfinite(self, p):
@@ -163,6 +183,11 @@ class ParticleScan:
         self.Jw[None] = ti.Vector([ti.math.inf, -ti.math.inf], ti.f64)
         self.n_solid[None] = 0
         self.n_water[None] = 0
+        self.n_inverted[None] = 0
+        self.first_inverted[None] = self.n
+        self.n_Jp_bad[None] = 0
+        self.Jp_min[None] = ti.math.inf
+        self.lowest_Jp[None] = self.n
         for p in range(self.live()):
             if self.particle_nonfinite(p):
                 self.n_bad[None] += 1
@@ -176,8 +201,15 @@ class ParticleScan:
                 if ti.static(self.has_F):
                     if self.solid(p):
                         J = self.s.F[p].cast(ti.f64).determinant()
+                        if J <= 0:
+                            self.n_inverted[None] += 1
+                            ti.atomic_min(self.first_inverted[None], p)
                         if ti.static(self.has_Jp):
-                            J *= ti.cast(self.s.Jp[p], ti.f64)
+                            Jp = ti.cast(self.s.Jp[p], ti.f64)
+                            ti.atomic_min(self.Jp_min[None], Jp)
+                            if Jp <= 0:
+                                self.n_Jp_bad[None] += 1
+                            J *= Jp
                         ti.atomic_min(self.detF[None][0], J)
                         ti.atomic_max(self.detF[None][1], J)
                         self.n_solid[None] += 1
@@ -201,6 +233,9 @@ class ParticleScan:
                         ti.atomic_min(self.worst_out[None], p)
                 if self.v2max[None] - self.s.v[p].cast(ti.f64).norm_sqr() <= 1e-12 * self.v2max[None]:
                     ti.atomic_min(self.fastest[None], p)
+                if ti.static(self.has_F and self.has_Jp):
+                    if self.solid(p) and ti.cast(self.s.Jp[p], ti.f64) == self.Jp_min[None]:
+                        ti.atomic_min(self.lowest_Jp[None], p)
 
     def run(self) -> dict:
         self.scan()
@@ -212,7 +247,11 @@ class ParticleScan:
                 "detF_min": float(dF[0]) if self.n_solid[None] else None,
                 "detF_max": float(dF[1]) if self.n_solid[None] else None,
                 "J_min": float(Jw[0]) if self.n_water[None] else None,
-                "J_max": float(Jw[1]) if self.n_water[None] else None}
+                "J_max": float(Jw[1]) if self.n_water[None] else None,
+                "inverted": int(self.n_inverted[None]), "first_inverted": int(self.first_inverted[None]),
+                "Jp_nonpositive": int(self.n_Jp_bad[None]),
+                "Jp_min": float(self.Jp_min[None]) if self.lowest_Jp[None] < self.n else None,
+                "lowest_Jp": int(self.lowest_Jp[None])}
 
 
 @dataclass
@@ -260,15 +299,25 @@ class Guard:
     """Per-frame checks for one simulation.  ``check(row)`` after each frame: None, or a failure.
 
     ``energy_jump``: the largest allowed rise of total energy in one frame, as a fraction
-    of the energy the scene has to spend (0 turns the energy check off: the playground's
-    pull adds energy on purpose).  The guard's running state (``state()``) goes into
-    checkpoints, so a resumed run checks exactly as an uninterrupted one.
+    of the energy the scene has to spend (0 turns the energy checks off: the playground's
+    pull adds energy on purpose).  ``energy_budget``: how far E may rise above all the
+    energy the scene was given, as a fraction of what it has to spend (default
+    DEFAULT_ENERGY_BUDGET, or 0, off, when ``energy_jump`` is 0).  The guard's running
+    state (``state()``) goes into checkpoints, so a resumed run checks exactly as an
+    uninterrupted one.
     """
 
-    def __init__(self, sim, energy_jump: float = DEFAULT_ENERGY_JUMP):
+    def __init__(self, sim, energy_jump: float = DEFAULT_ENERGY_JUMP, energy_budget: Optional[float] = None):
         self.sim = sim
         self.scan = ParticleScan(sim.solver)
         self.energy_jump = float(energy_jump)
+        if energy_budget is None:
+            energy_budget = DEFAULT_ENERGY_BUDGET if self.energy_jump > 0 else 0.0
+        self.energy_budget = float(energy_budget)
+        # snow models count inversions and capped hardening in their return mapping
+        models = getattr(sim.solver, "models", {}) or {}
+        self.snow = [(k, m) for k, m in sorted(models.items()) if getattr(m, "plastic", False)
+                     and hasattr(m, "events")]
         sc = sim.scene
         self.g = tuple(float(c) for c in sc.gravity)
         self.size = tuple(float(c) for c in sc.domain.size)
@@ -279,6 +328,8 @@ class Guard:
         self.injected_prev = 0.0        # emitters' cumulative energy at the last checked frame
         self.max_growth = 0.0           # max (E - E0) / A0 so far
         self.max_jump = 0.0             # max one-frame rise / scale so far
+        self.max_budget = 0.0           # max (E - E0 - emitted) / scale(E0 + emitted) so far
+        self.mass_peak = 0.0            # largest live mass seen (what sinks could ever remove)
         self.detF = [math.inf, -math.inf]
         self.Jw = [math.inf, -math.inf]
         self.last = {}
@@ -303,18 +354,66 @@ class Guard:
     def state(self) -> dict:
         return {"E0": self.E0, "E_prev": self.E_prev, "max_growth": self.max_growth,
                 "max_jump": self.max_jump, "detF": list(self.detF), "Jw": list(self.Jw),
-                "injected_prev": self.injected_prev}
+                "injected_prev": self.injected_prev, "max_budget": self.max_budget,
+                "mass_peak": self.mass_peak}
 
     def load_state(self, st: dict):
         self.E0, self.E_prev = st["E0"], st["E_prev"]
         self.max_growth, self.max_jump = st["max_growth"], st["max_jump"]
         self.detF, self.Jw = list(st["detF"]), list(st["Jw"])
         self.injected_prev = float(st.get("injected_prev", 0.0))
+        self.max_budget = float(st.get("max_budget", 0.0))
+        self.mass_peak = float(st.get("mass_peak", 0.0))
 
+    # -- snow ---------------------------------------------------------------------
+    def snow_events(self) -> dict:
+        """Inverted return mappings and capped hardenings since the last check (and clear them)."""
+        out = {"inverted": 0, "capped": 0, "material": None}
+        for k, m in self.snow:
+            ev = m.events.to_numpy()
+            if ev.any():
+                out["inverted"] += int(ev[0])
+                out["capped"] += int(ev[1])
+                if out["material"] is None:
+                    out["material"] = k
+                m.events.fill(0)
+        return out
+
+    def snow_detail(self, ev: dict, st: dict) -> str:
+        """What went wrong with snow this frame ('' when nothing did)."""
+        from taichi_apic.materials.snow import HARDENING_EXP_CAP
+        parts = []
+        mats = self.sim.scene.materials
+        if ev["inverted"]:
+            parts.append(f"snow inverted (det F_E <= 0) in {ev['inverted']} return mapping"
+                         f"{'s' if ev['inverted'] != 1 else ''} this frame: the clamp keeps J_p positive, "
+                         f"but the element was crushed through itself")
+        if ev["capped"]:
+            xi = mats[ev["material"]].hardening if ev["material"] is not None else float("nan")
+            lo = st.get("Jp_min")
+            lo_txt = f", lowest J_p = {lo:.3g}" if lo is not None else ""
+            parts.append(f"snow hardening exp(xi (1 - J_p)) reached its cap e^{HARDENING_EXP_CAP:g} = "
+                         f"{math.exp(HARDENING_EXP_CAP):.3g} in {ev['capped']} return mapping"
+                         f"{'s' if ev['capped'] != 1 else ''} this frame (xi = {xi:g}{lo_txt}: J_p < "
+                         f"1 - {HARDENING_EXP_CAP:g}/xi), so the stress is clipped, no longer the model's")
+        if st.get("Jp_nonpositive"):
+            n = st["Jp_nonpositive"]
+            parts.append(f"{n} particle{'s' if n != 1 else ''} hold{'s' if n == 1 else ''} J_p <= 0 "
+                         f"(lowest {st['Jp_min']:.3g})")
+        return "; ".join(parts)
     # -- the check ------------------------------------------------------------
     def check(self, row) -> Optional[GuardFailure]:
         st = self.scan.run()
         self.last = st
+        ev = self.snow_events()
+        snow = self.snow_detail(ev, st)
+        st["snow_inverted"], st["snow_capped"] = ev["inverted"], ev["capped"]
+        failure = self._check(row, st, ev, snow)
+        if failure is not None and snow and failure.check != "snow":
+            failure.detail += f" (also: {snow})"
+        return failure
+
+    def _check(self, row, st, ev, snow) -> Optional[GuardFailure]:
         finite_row = all(math.isfinite(v) for v in row.values() if isinstance(v, float))
         if st["nonfinite"] or row.get("nonfinite", 0) or not finite_row:
             n = max(st["nonfinite"], int(row.get("nonfinite", 0)))
@@ -333,6 +432,9 @@ class Guard:
             detail = (f"the adaptive dt collapsed to {self.sim.solver.stable_dt(*self._dt_args()):.3g} s "
                       f"(max|v| = {st['max_speed']:.3g} m/s), so the frame could not be finished")
             return self._fail("dt", row, st, detail, st["fastest"])
+        if snow:
+            idx = st["first_inverted"] if (ev["inverted"] and st["inverted"]) else st["lowest_Jp"]
+            return self._fail("snow", row, st, snow, idx)
         E = self.total_energy(row)
         injected = float(row.get("emitted_energy", 0.0) or 0.0)
         if self.E0 is None:
@@ -349,6 +451,20 @@ class Guard:
                           f"times the {ref:.3g} J the scene has to spend (limit {self.energy_jump:g})")
                 return self._fail("energy", row, st, detail, st["fastest"])
             self.max_jump = max(self.max_jump, jump)
+        # cumulative: E against everything the scene was given (see the module docstring)
+        self.mass_peak = max(self.mass_peak, row["mass"])
+        supply = max(0.0, -self.floor_energy(self.mass_peak))
+        given = self.E0 + injected + supply
+        ref = self.scale(row, self.E0 + injected)
+        over = (E - given) / ref
+        if self.energy_budget > 0 and over > self.energy_budget:
+            by = f" plus the {injected:.3g} J emitters brought in" if injected else ""
+            sup = f" plus the {supply:.3g} J gravity could supply" if supply else ""
+            detail = (f"total energy {E:.4g} J is {E - given:.3g} J above the initial {self.E0:.4g} J{by}{sup}, "
+                      f"{over:.2f} times the {ref:.3g} J the scene has to spend (limit {self.energy_budget:g}): "
+                      f"a slow blow-up, energy creeping up over many frames (at most {self.max_jump:.2f} in one)")
+            return self._fail("energy_budget", row, st, detail, st["fastest"])
+        self.max_budget = max(self.max_budget, over)
         self.max_growth = max(self.max_growth, (E - self.E0 - injected) / A0)
         self.E_prev = E
         self.injected_prev = injected
@@ -417,6 +533,17 @@ class Guard:
             soft = ""
         if check == "outside":
             return steps + soft + " (particles should never leave the box: please report this scene)"
+        if check == "snow":
+            # an inversion is a step too long for the deformation (more substeps); a capped
+            # hardening is a material the model cannot represent (a smaller xi)
+            snow = [m for m in scene.materials if m.model == "snow"]
+            if not (self.last.get("snow_capped") or self.last.get("Jp_nonpositive")) or not snow:
+                return steps
+            from taichi_apic.materials.snow import HARDENING_EXP_CAP
+            m = mat if (mat is not None and mat.model == "snow") else snow[0]
+            return (f"a smaller hardening ({m.name!r}: xi = {m.hardening:g}; with xi <= {HARDENING_EXP_CAP:g} "
+                    f"the cap is out of reach) or a larger theta_c (now {m.theta_c:g}: snow compacts less "
+                    f"before it yields), or {steps}")
         return steps + soft
 
     def _fail(self, check, row, st, detail, idx) -> GuardFailure:

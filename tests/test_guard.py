@@ -149,3 +149,97 @@ def test_cli_blowup_keeps_what_was_written_and_saves_the_last_good_state(tmp_pat
     assert rep["check"] == "nonfinite" and rep["frame"] == 3 and rep["worst"]["index"] == 0
     c = ckpt.load(os.path.join(out, "checkpoints", "frame_00002.npz"))
     assert c.frame == 2 and np.isfinite(c.arrays["v"]).all()
+
+
+# ---------------------------------------------------------------------------------------
+# Snow: inverted elements, capped hardening, J_p <= 0
+# ---------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def snow():
+    sc = apply_overrides(load_scene(os.path.join(ROOT, "scenes", "snowball_2d.toml")), grid=24)
+    s = Simulation(sc, fused=False)
+    s.advance_frame()
+    return s
+
+
+def test_snow_inversion_is_named(snow):
+    """A snow element crushed through itself (det F_E < 0) is caught by the return mapping's
+    count, and the message says what happened and which particle."""
+    g = Guard(snow)
+    assert g.check(snow.diagnostics()) is None
+    old = poke(snow.solver.F, 7, np.diag([1.0, -0.5]))
+    try:
+        snow.solver.plasticity()                 # the return mapping of one substep
+        f = g.check(snow.diagnostics())
+    finally:
+        poke(snow.solver.F, 7, old)
+    assert f is not None and f.check == "snow"
+    assert f.worst["index"] == 7 and f.worst["detF"] < 0
+    assert "snow inverted (det F_E <= 0) in 1 return mapping this frame" in f.detail
+    assert f.advice == "a smaller time.cfl (now 0.5) or time.wave_cfl (now 0.5) for more substeps"
+    assert g.check(snow.diagnostics()) is None   # counted once: the next frame starts clean
+
+
+def test_snow_capped_hardening_and_nonpositive_Jp_are_named(snow):
+    """xi (1 - J_p) > 20: the stress uses the cap e^20, not the model's h: the guard says so.
+    J_p <= 0 (no return mapping makes it now, but a state can hold it) is named too."""
+    g = Guard(snow)
+    assert g.check(snow.diagnostics()) is None
+    Jp = snow.solver.Jp.to_numpy()
+    try:
+        a = Jp.copy()
+        a[3] = -1.5                              # xi (1 - J_p) = 25
+        snow.solver.Jp.from_numpy(a)
+        snow.solver.plasticity()
+        f = g.check(snow.diagnostics())
+    finally:
+        snow.solver.Jp.from_numpy(Jp)
+    assert f is not None and f.check == "snow" and f.worst["index"] == 3
+    assert "snow hardening exp(xi (1 - J_p)) reached its cap e^20 = 4.85e+08 in 1 return mapping" in f.detail
+    assert "1 particle holds J_p <= 0 (lowest -1.5" in f.detail
+    assert f.advice.startswith("a smaller hardening ('snow': xi = 10; with xi <= 20 the cap is out of reach)")
+
+
+# ---------------------------------------------------------------------------------------
+# Cumulative energy budget
+# ---------------------------------------------------------------------------------------
+def test_slow_blowup_is_caught_by_the_energy_budget():
+    """The spinning disk (no gravity, no walls reached; omega = 8 rad/s, so its 196 J of kinetic
+    energy, not the one-cell-per-frame floor M (dx fps)^2 / 2 = 98 J, is what it has to spend)
+    gets 5 % more speed after every frame: 10 % more energy a frame, never a quarter in one
+    frame, so the one-frame check lets it pass; after 3 frames E is 1.1025^3 - 1 = 0.34 of E0
+    above all the energy the scene was given (limit 0.25), and the budget check stops it."""
+    sc = apply_overrides(load_scene(os.path.join(ROOT, "scenes", "rotating_disk_2d.toml")), grid=24)
+    sc = replace(sc, bodies=(replace(sc.bodies[0], angular_velocity=(8.0,)),))
+    s = Simulation(sc)
+    g = Guard(s)
+    row = s.diagnostics()
+    assert g.check(row) is None
+    assert g.scale(row, g.E0) == pytest.approx(g.E0) and g.E0 > 1.5 * 0.5 * row["mass"] * (24 * sc.domain.dx) ** 2
+    failure = None
+    for _ in range(8):
+        s.advance_frame()
+        s.solver.v.from_numpy(s.solver.v.to_numpy() * 1.05)
+        s.solver.measure_speed()
+        failure = g.check(s.diagnostics())
+        if failure is not None:
+            break
+    assert failure is not None and failure.check == "energy_budget", failure
+    assert failure.frame == 3
+    assert 0.05 < g.max_jump < 0.25                       # the one-frame check never came close
+    msg = failure.message(sc.source)
+    assert "\n" not in msg and "a slow blow-up" in msg and "(limit 0.25)" in msg
+
+
+def test_a_normal_run_stays_inside_its_energy_budget():
+    """The default scene (water column, jelly, snowball, gravity) at a toy grid for 2 s: a
+    passive scene only loses energy (walls and plasticity dissipate; gravity's work is in E
+    as potential energy), so E never rises above E0 (measured max 0 of the budget)."""
+    sc = apply_overrides(load_scene(os.path.join(ROOT, "scenes", "default.toml")), grid=24)
+    s = Simulation(sc)
+    g = Guard(s)
+    assert g.check(s.diagnostics()) is None
+    for _ in range(48):
+        s.advance_frame()
+        assert g.check(s.diagnostics()) is None
+    assert g.max_budget <= 0.01, g.max_budget

@@ -206,3 +206,45 @@ def test_mpm_viscosity_bounds_the_time_step():
     fast.advance_frame()
     ke = fast.diagnostics()["kinetic_energy"]
     assert not (ke < KE[0]), ke           # grows or turns non-finite
+
+
+# ---------------------------------------------------------------------------------------
+# Snow: an inverted element keeps J_p positive; capped hardening is counted
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("dim", [2, 3])
+def test_snow_inverted_element_keeps_Jp_positive_and_is_counted(dim):
+    """F = Q diag(1, .., 1, -1/2): det F < 0, an element crushed through itself.  The singular
+    values' magnitudes are (1, .., 1, 1/2); the clamp to [1 - theta_c, 1 + theta_s] moves the
+    volume 0.5 / 0.975 into J_p, which must stay positive (Taichi's 3D SVD returns sigma = -1/2,
+    and J_p *= sigma / clamp(sigma) made it -0.51), and the inversion stays in F_E (det < 0),
+    where the run guard sees it.  The return mapping counts it in ``events[0]``."""
+    spec = SPECS[1]
+    pr = MaterialProbe(spec, dim)
+    rng = np.random.default_rng(7)
+    Q = rotations(dim, rng)
+    D = np.eye(dim)
+    D[-1, -1] = -0.5
+    F = Q @ D
+    pr.model.events.fill(0)
+    _, _, Fp, Jp = pr.eval(F)
+    lo = 1 - spec.theta_c
+    np.testing.assert_allclose(Jp, 0.5 / lo, rtol=1e-10)
+    np.testing.assert_allclose(np.linalg.det(Fp), -lo, rtol=1e-10)
+    assert pr.model.events.to_numpy()[0] == N and pr.model.events.to_numpy()[1] == 0
+
+
+def test_snow_hardening_cap_is_counted():
+    """h = exp(xi (1 - J_p)) is capped at exp(20) so tau stays finite; with J_p > 0 only
+    xi > 20 reaches it.  xi = 50, F = 0.7 I: J_p = (0.7 / 0.975)^2 = 0.515, xi (1 - J_p) = 24:
+    the stress uses e^20 (not e^24) and the return mapping counts the capped particle."""
+    spec = Material(name="hard", model="snow", E=1.4e5, nu=0.2, density=400.0, hardening=50.0)
+    pr = MaterialProbe(spec, 2)
+    pr.model.events.fill(0)
+    F = np.broadcast_to(0.7 * np.eye(2), (N, 2, 2)).copy()
+    _, _, Fp, Jp = pr.eval(F)
+    lo = 1 - spec.theta_c
+    np.testing.assert_allclose(Jp, (0.7 / lo) ** 2, rtol=1e-10)
+    assert pr.model.events.to_numpy()[1] == N
+    tau1, _, _, _ = pr.eval(Fp, Jp=np.ones(N))
+    tauc, _, _, _ = pr.eval(Fp, Jp=Jp)
+    np.testing.assert_allclose(tauc, tau1 * math.exp(20.0), rtol=1e-10)
