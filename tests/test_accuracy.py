@@ -156,3 +156,40 @@ def test_cli_lists_the_quick_study(capsys):
     assert out[-1] == f"{len(accuracy.plan('quick', ['free_fall']))} configurations"
     assert all(line.startswith("free_fall:") for line in out[:-1])
     assert main(["study", "accuracy", "--cases", "nope", "--list"]) == 2
+
+
+def test_viscous_taylor_green_decay_rate_is_4_nu_k2():
+    """scenes/validation/taylor_green_viscous.toml at 24 cells (22 across the vortex), APIC.
+
+    The mode u = U (sin kx cos ky, -cos kx sin ky), k = pi / L over the fluid box L, is an exact
+    solution of the Navier-Stokes equations in a free-slip box: the velocity decays as
+    exp(-nu |k|^2 t) = exp(-2 nu k^2 t), so the kinetic energy as exp(-4 nu k^2 t)
+    (nu = 0.01 m^2/s: 0.47 /s here).  The rate is a least-squares fit of ln KE over the 0.5 s.
+    The transfer dissipates a little of the vortex on its own (the same run with nu = 0 decays
+    at 0.085 /s, from particles bunching at the hyperbolic points); its rate is subtracted, and
+    what viscosity adds must be 4 nu k^2 to 5 % (measured -1.3 %)."""
+    import numpy as np
+    from dataclasses import replace
+    from taichi_apic.seeding import seed_scene
+    from taichi_apic.simulation import Simulation
+    case = CASES["taylor_green_viscous"]
+    k = case.knobs({"grid": 24, "transfer": "apic", "precision": "f32"})
+    rates = {}
+    for viscous in (True, False):
+        sc = case.scene(k)
+        if not viscous:
+            sc = replace(sc, materials=tuple(replace(m, viscosity=0.0) for m in sc.materials))
+        sim = Simulation(sc, seeded=case.seed(sc, seed_scene(sc)))
+        assert ("viscosity" in sim.plan.stage_names()) == viscous
+        t, ke = [], []
+        for _ in range(sc.time.frames):
+            sim.advance_frame()
+            t.append(sim.t)
+            ke.append(sim.diagnostics()["kinetic_energy"])
+        assert t[-1] == pytest.approx(0.5)
+        rates[viscous] = -np.polyfit(t, np.log(ke), 1)[0]
+    lo, hi = case.box(sc)
+    m = case.scene(k).materials[0]
+    exact = 4.0 * (m.viscosity / m.density) * (math.pi / (hi[0] - lo)) ** 2
+    assert 0 < rates[False] < 0.25 * exact, rates          # the grid resolves the vortex
+    assert rates[True] - rates[False] == pytest.approx(exact, rel=0.05), (rates, exact)
