@@ -39,7 +39,9 @@ def _res(text):
         raise argparse.ArgumentTypeError(f"--res: {text!r} is not WIDTHxHEIGHT (e.g. 640x480)")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv=None) -> argparse.ArgumentParser:
+    """The parser; given the command line, only the command it names imports its module
+    (``study`` pulls in every study, which a plain ``run`` should not wait for)."""
     p = argparse.ArgumentParser(prog="taichi-apic",
                                 description="Hybrid particle/grid simulation: PIC, FLIP, RPIC, APIC on MPM and MAC-fluid solvers.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -71,7 +73,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep the newest K checkpoints (default 2)")
 
     # further commands live in their own modules: each has add_arguments(parser) and run(args) -> int
+    wanted = None
+    if argv is not None:
+        words = [a for a in argv if not a.startswith("-")]
+        wanted = words[0] if words and not ({"-h", "--help"} & set(argv[:1])) else None
     for name, module, text in EXTRA_COMMANDS:
+        if wanted is not None and wanted != name:
+            sub.add_parser(name, help=text)     # listed in --help; its options load when named
+            continue
         try:
             mod = importlib.import_module(module)
         except ImportError:
@@ -433,7 +442,7 @@ def cmd_run(args) -> int:
 
 def main(argv=None) -> int:
     from taichi_apic.scene.loader import SceneError
-    args = build_parser().parse_args(argv)
+    args = build_parser(sys.argv[1:] if argv is None else argv).parse_args(argv)
     try:
         if args.command == "check":
             return cmd_check(args)

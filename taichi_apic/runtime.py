@@ -9,7 +9,9 @@ from __future__ import annotations
 import ast
 import atexit
 import functools
+import linecache
 import os
+import sys
 import textwrap
 
 import taichi as ti
@@ -62,12 +64,33 @@ def _lean_source_positions():
     # ... and re-flowed line by line through textwrap at each of those call sites
     if not isinstance(getattr(ki, "textwrap", None), _MemoTextwrap):
         ki.textwrap = _MemoTextwrap()
+    # each @ti.func / @ti.kernel asks whether it is being defined in a class body through
+    # inspect.getframeinfo (a module lookup per call, a tenth of a warm start); the same
+    # test, reading the class-defining frame's current source line directly:
+    if hasattr(ki, "_inside_class") and hasattr(ki, "_KERNEL_CLASS_STACKFRAME_STMT_RES") \
+            and not getattr(ki._inside_class, "_lean", False):
+        patterns = ki._KERNEL_CLASS_STACKFRAME_STMT_RES
+
+        def _inside_class(level_of_class_stackframe):
+            try:
+                f = sys._getframe(level_of_class_stackframe)
+            except ValueError:
+                return False
+            line = linecache.getline(f.f_code.co_filename, f.f_lineno).strip()
+            return any(p.match(line) for p in patterns)
+
+        _inside_class._lean = True
+        ki._inside_class = _inside_class
 
 
 class _MemoTextwrap:
     """``textwrap.fill`` / ``dedent`` with their results kept: pure functions of their text."""
     fill = staticmethod(functools.lru_cache(maxsize=None)(textwrap.fill))
     dedent = staticmethod(functools.lru_cache(maxsize=None)(textwrap.dedent))
+
+
+# applied at import, before any module of this package decorates its kernels
+_lean_source_positions()
 
 
 def real(precision: str):
@@ -98,7 +121,6 @@ def init(arch: str = "cpu", precision: str = "f32", threads: int | None = None,
             kw.pop(key)
     if threads:
         kw["cpu_max_num_threads"] = int(threads)
-    _lean_source_positions()
     ti.init(**kw)
     _state["arch"] = arch
     # Taichi writes its offline kernel cache only when its program is finalized, which a
