@@ -6,6 +6,28 @@ domain, no energy jump), keep its mass to 1e-12 (particles carry fixed masses; o
 summation order may differ), gain at most ``energy_tol`` of the energy it has to spend, and
 keep det F (solids) and J (water) inside the case's bounds.  All cases run in f32, two in
 f64 as well; ``taichi-apic study stability`` runs the same cases at full size.
+
+Where the bounds come from.  The energy tolerance is physics: a passive scene cannot gain
+energy (gravity's work is potential energy in E, walls and colliders are static), so 1e-3 of
+A0 is f32 round-off of the sums (about 1e-7) with room, and far below any blow-up.  The det F
+and J envelopes were set from measured ranges with a margin;
+``test_envelopes_fit_the_impact_strain`` holds each against an estimate made from the scene
+file alone: an elastic body that
+lands at speed v (initial velocity plus the free fall to what it hits) is compressed behind
+the impact wave by the 1D strain eps = v / c_p (kinetic energy rho v^2 / 2 into strain energy
+(lambda + 2 mu) eps^2 / 2; water: the water-hammer J = 1 - v / c).  So a bulk lower bound must
+admit 1 - eps (tighter would fail correct physics), and for elastic bodies it stays within
+1 - 5 eps (measured 1.2 to 3 eps: the disk's and the sphere collider's curved contacts
+concentrate strain, and the fixed-corotated pressure lambda (J - 1) J softens under
+compression); the rebound's tension comes from the same strain energy, so the upper bound is
+no looser than the lower (u - 1 <= 1 - l).  Snow yields at theta_c = 2.5 %, so its volume
+change is plastic compaction, not an elastic impact strain; its envelopes only exclude
+inversion (> 0).  The per-case estimates (v, c_p, eps):
+
+    impact 20 m/s, 36.7 m/s, 0.545        stiff 1.98, 116, 0.017
+    incompressible_045 1.72, 13.8, 0.125  incompressible_049 1.72, 29.3, 0.059
+    thin_rod 1.98, 11.6, 0.171            fixed_dt_clamped 3.59, 36.7, 0.098
+    water_corner 2.81, 31.6, 0.089        flip_slosh (the column's collapse) 1.73, 10, 0.173
 """
 import functools
 import os
@@ -115,3 +137,48 @@ def test_study_dispatcher(monkeypatch, capsys):
     assert main(["study", "stability", "--cases", "impakt"]) == 2
     assert capsys.readouterr().err.strip() == (
         "--cases: 'impakt' is not a stress case; allowed: " + ", ".join(st.CASE_KEYS))
+
+
+def impact_strain(c):
+    """(v, c_p, eps = v / c_p) of the fastest-landing body of a stress case, from its scene file:
+    its initial speed, plus the free fall from its lowest point to the sphere collider top or
+    the floor (the wall band) below it."""
+    import math
+    from taichi_apic.scene.loader import load_scene
+    sc = load_scene(os.path.join(st.STRESS_DIR, c.scene))
+    g = -sc.gravity[1]
+    floor = sc.domain.wall_cells * sc.domain.dx
+    worst = (0.0, 1.0, 0.0)
+    for b in sc.bodies:
+        m = sc.material(b.material)
+        lo = b.min[1] if b.shape == "box" else b.center[1] - b.radius
+        tops = [k.center[1] + k.radius for k in sc.colliders if k.type == "sphere" and k.center[1] + k.radius < lo]
+        h = lo - max(tops + [floor])
+        vx, vy = b.velocity or (0.0, 0.0)
+        v = math.hypot(vx, math.sqrt(vy * vy + 2 * g * max(h, 0.0)))
+        if v / m.wave_speed > worst[2]:
+            worst = (v, m.wave_speed, v / m.wave_speed)
+    return worst
+
+
+@pytest.mark.parametrize("key", st.CASE_KEYS)
+def test_envelopes_fit_the_impact_strain(key):
+    """Each case's det F / J envelope against the 1D impact strain eps = v / c_p estimated from
+    the scene file alone (see the module docstring): it admits 1 - eps, an elastic bulk bound
+    stays within 1 - 5 eps, tension is no looser than compression, nothing may invert."""
+    c = st.case(key)
+    from taichi_apic.scene.loader import load_scene
+    models = {m.model for m in load_scene(os.path.join(st.STRESS_DIR, c.scene)).materials}
+    v, cp, eps = impact_strain(c)
+    for bounds in (c.detF, c.detF_bulk, c.J):
+        if bounds is not None:
+            assert 0 < bounds[0] < 1 < bounds[1], (key, bounds)
+    if "snow" in models:
+        return                                           # plastic compaction (module docstring)
+    if c.detF_bulk is not None:
+        lo, hi = c.detF_bulk
+        assert max(0.0, 1 - 5 * eps) <= lo <= 1 - eps, (key, lo, eps)
+        assert hi - 1 <= 1 - lo, (key, c.detF_bulk)
+        assert c.detF[0] <= lo and c.detF[1] >= hi, (key, c.detF, c.detF_bulk)
+    if c.J is not None:
+        assert c.J[0] <= 1 - eps, (key, c.J, eps)
