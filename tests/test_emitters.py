@@ -184,11 +184,19 @@ def run():
 
 def test_emission_rates(run):
     """'rate': floor(rate t) particles by time t (the fraction carries over), here 300/s for
-    0.5 s before the first particles reach the sink.  'fill': the nozzle is kept full while its
-    content leaves at v, so it adds v w ppc / dx^2 = 1 m/s x 0.125 m x 4096 = 512 per second.
-    Measured: the nozzle alone 549/s (1.07: the liquid just ahead of the inflow face speeds up a
-    little), both emitters 843/s against 812 (1.04).  Band: 10 %; a per-cell refill that
-    over-packs jittered particles gave 1.5."""
+    0.5 s before the first particles reach the sink.  'fill': the nozzle is an inflow boundary
+    at v, and the projection makes the liquid divergence-free, so the volume leaving its top
+    face is v w per second; the refill keeps one particle in every sub-cell the liquid has
+    left, ppc / dx^2 particles per unit volume: v w ppc / dx^2 = 1 m/s x 0.125 m x 4096 =
+    512 per second.  Where the bounds come from (not from a run):
+    - above: the particles may pack denser than ppc (a jittered particle leaves its sub-cell
+      before its cell empties) up to the packing the solver's volume correction leaves alone,
+      ``fluid.PACKING_SLACK`` = 25 % above rest; more would be pushed apart, so the count rate
+      cannot exceed 1.25 x the volume flow for long;
+    - below: one sub-cell row of the nozzle (8 of its 48 points) may be in transit when it is
+      counted, 8 / 256 = 3 % of the 0.5 s count; 5 %.
+    Measured: the nozzle alone 549/s (1.07), both emitters 843/s against 812 (1.04); a per-cell
+    refill that over-packed jittered particles gave 1.5, beyond the bound."""
     sim, n0, rows, _ = run
     s = sim.solver
     t = np.array([r["time"] for r in rows])
@@ -203,11 +211,13 @@ def test_emission_rates(run):
     rate_expected = np.floor(RATE * t[i])
     total = emitted[i]
     nozzle = total - rate_expected
-    assert abs(nozzle - (fill_slots + flow * t[i])) < 0.1 * flow * t[i], (total, nozzle, flow * t[i])
-    # steady rate over the last second: both emitters together
+    from taichi_apic.solvers.fluid import PACKING_SLACK
+    lo, hi = 0.95, 1.0 + PACKING_SLACK
+    assert lo * flow * t[i] < nozzle - fill_slots < hi * flow * t[i], (total, nozzle, flow * t[i])
+    # steady rate over the last second: both emitters together (the rate emitter's part is exact)
     j = np.searchsorted(t, 0.5 - 1e-9)
     per_s = (emitted[-1] - emitted[j]) / (t[-1] - t[j])
-    assert per_s == pytest.approx(RATE + flow, rel=0.1), per_s
+    assert RATE + lo * flow < per_s < RATE + hi * flow, per_s
     assert s.emission_counts()["not_emitted"] == 0
 
 
