@@ -42,15 +42,14 @@ class Trips:
         return [float(g.m.to_numpy().sum()) for g in self.s.layout.groups]
 
     def trip(self):
-        s = self.s
+        calls = dict(self.sim.calls)
         if self.fluid:
-            s.clear_grid()
-            s.p2g()
+            for name in ("mark_cells", "clear_grid", "p2g"):
+                calls[name](0.0)
             self.grid_masses.append(self.grid_mass())
-            s.grid_update(0.0)
-            s.g2p()
+            calls["grid_update"](0.0)
+            calls["g2p"](0.0)
         else:
-            calls = dict(self.sim.calls)
             calls["p2g"](0.0)
             self.grid_masses.append(self.grid_mass())
             for name, call in self.sim.calls:
