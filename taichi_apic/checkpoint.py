@@ -27,8 +27,8 @@ Each file is a NumPy ``.npz`` (uncompressed) holding
 A file is written under a temporary name in the same folder, flushed, fsync'ed and
 then renamed into place, so ``checkpoints/`` only ever holds complete checkpoints.
 
-Which fields: a solver's ``checkpoint_fields()`` (name -> field; the MPM solver has
-it) or, failing that, its ``particle_fields()`` plus ``vmax2`` and the grid groups'
+Which fields: a solver's ``checkpoint_fields()`` (name -> field; the MPM and the
+fluid solver have it) or, failing that, its ``particle_fields()`` plus ``vmax2`` and the grid groups'
 velocity fields, with the attribute names x, v, C, m, mat, F, J, Jp where they match.
 """
 import json

@@ -415,3 +415,32 @@ def test_fountain_resume_reproduces_the_run(tmp_path):
     c = ckpt.load(ckpt.latest(a))
     assert {"n_active", "tally", "emitted_energy", "emit_acc"} <= set(c.arrays)
     assert int(c.arrays["n_active"]) == n[-1] == c.meta["n_active"]
+
+
+def test_binned_p2g_sorts_and_scatters_only_the_live_particles(run):
+    """On CPU the fluid's P2G is binned (atomic-free): emission and sinks change the live set,
+    so the particles are re-sorted before the next P2G, and the dead slots behind the live
+    count are neither sorted nor scattered: each face group receives exactly the mass of the
+    live particles, and the dead slots keep their contents."""
+    sim = run[0]
+    s = sim.solver
+    if s.binning is None:
+        pytest.skip("float-atomic P2G (not a CPU run)")
+    assert s.p2g_mode == "binned" and s.binning.sorts > 10      # re-sorted as particles came and went
+    n = s.active_count()
+    assert 0 < n < s.n
+    m, x = s.m.to_numpy(), s.x.to_numpy()
+    m[n:] = 1.0e6                       # a dead slot scattered would show in the face masses
+    x[n:] = x[0]                        # ... at a position on the grid
+    s.m.from_numpy(m)
+    s.x.from_numpy(x)
+    s.binning.flag[None] = 1
+    s.mark_cells()
+    s.clear_grid()
+    dict(s.stage_calls())["p2g"](0.0)
+    b = s.binning
+    assert b.flag[None] == 0 and int(b.slab_p.to_numpy()[-1]) == n
+    assert np.all(np.diff(b.row0.to_numpy()[:n]) >= 0)          # live particles sorted by row
+    for c in s.chan:
+        assert float(c.m.to_numpy().sum()) == pytest.approx(float(m[:n].sum()), rel=1e-4)
+    assert np.all(s.m.to_numpy()[n:] == 1.0e6) and np.all(s.x.to_numpy()[n:] == x[0])

@@ -255,3 +255,99 @@ def test_fluid_scene_plan_matches_solver_stages(name):
     assert plan.stage_names() == ["mark_cells", "clear_grid", "p2g", "grid_update", "project",
                                   "extrapolate", "g2p", "advect"]
     assert scene.solver == "fluid" and all(scene.material(b.material).model == "water" for b in scene.bodies)
+
+
+# ---------------------------------------------------------------------------------------
+# Binned (atomic-free) P2G on CPU
+# ---------------------------------------------------------------------------------------
+def dam_break(grid=64):
+    """scenes/dam_break_2d.toml at 64 x 32 cells: 1310 particles, more than the 512-iteration
+    chunk Taichi gives each CPU thread, so a float-atomic P2G has two threads racing."""
+    return apply_overrides(load_scene(os.path.join(ROOT, "scenes", "dam_break_2d.toml")), grid=grid)
+
+
+def test_binned_fluid_runs_are_bit_reproducible():
+    """Two runs of the dam break, 12 frames (175 substeps, some 25 re-sorts), 2 CPU threads,
+    f32: the same particles bit for bit.  With float atomics in P2G the face sums depend on
+    which thread adds first (at 256 cells two 2-thread runs ended 3e-5 m apart after 24
+    frames, at 64 cells f64 runs differ by 1e-15 after 12 frames); the binned P2G sums
+    every face in one fixed order and the pressure solver's dot products are blocked."""
+    from taichi_apic.solvers.binning import cpu_threads
+    if cpu_threads() < 2:
+        pytest.skip("needs 2 CPU threads (one thread is trivially reproducible)")
+    runs = []
+    for _ in range(2):
+        sim = Simulation(dam_break(), precision="f32")
+        s = sim.solver
+        assert s.p2g_mode == "binned" and s.binning.T == 2 and not s.transfer.atomic
+        for _ in range(12):
+            sim.advance_frame()
+        runs.append((sim.particles(), s.binning.sorts, sim.steps))
+    (a, sorts, steps), (b, sorts_b, steps_b) = runs
+    assert (sorts, steps) == (sorts_b, steps_b) and sorts >= 2 and steps > 50
+    assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"])
+    assert np.abs(a["x"][:, 0]).max() > 0.3                  # the front has moved
+
+
+def test_binned_and_atomic_p2g_agree_to_round_off():
+    """One P2G of the same particles (jittered dam break, random velocities and affine C so
+    every APIC term counts), f64, binned against float atomics: every face's momentum and
+    mass agree to 1e-12 of the largest (only the summation order differs).  The MAC face
+    groups reach one row below the row a particle is sorted by, so the slabs are one row
+    wider than the collocated grid's (the width rule covers every group's stencil)."""
+    from taichi_apic.solvers.binning import SlabBinning
+    sims = {mode: Simulation(dam_break(), precision="f64", p2g_mode=mode) for mode in ("binned", "atomic")}
+    a, b = sims["atomic"].solver, sims["binned"].solver
+    assert a.p2g_mode == "atomic" and a.transfer.atomic and b.binning is not None
+    assert SlabBinning.row_reach(b) == (-1, 2) and b.binning.wmin == 2 * 2 + 3 + 1
+    rng = np.random.default_rng(3)
+    n = a.n
+    a.v.from_numpy(rng.normal(size=(n, 2)))
+    a.C.from_numpy(rng.normal(size=(n, 2, 2)) * 10.0)
+    b.copy_state_from(a)                                     # copies, then sorts by cell
+    xa, xb = a.x.to_numpy(), b.x.to_numpy()
+    assert not np.array_equal(xa, xb) and np.array_equal(np.sort(xa, axis=0), np.sort(xb, axis=0))
+    for s in (a, b):
+        s.mark_cells()
+        s.clear_grid()
+        dict(s.stage_calls())["p2g"](0.0)
+    for ca, cb in zip(a.chan, b.chan):
+        for name in ("v", "m"):
+            fa, fb = getattr(ca, name).to_numpy(), getattr(cb, name).to_numpy()
+            scale = np.abs(fa).max()
+            assert scale > 0
+            assert np.abs(fa - fb).max() <= 1e-12 * scale, (ca.a, name, np.abs(fa - fb).max() / scale)
+    # every particle's mass went onto the faces exactly once (no slab skipped or scattered twice)
+    m = a.m.to_numpy().sum()
+    for c in b.chan:
+        assert c.m.to_numpy().sum() == pytest.approx(m, rel=1e-12)
+
+
+def test_binned_fluid_resume_with_two_threads_is_bit_identical(tmp_path):
+    """dam_break_2d at 64 cells through the CLI with 2 threads: 6 frames in one go against 3
+    frames and a --resume to 6.  The binning state (sorted rows, slab bounds, re-sort flag)
+    is in the checkpoint, so the last checkpoints and the PNGs are the same bit for bit."""
+    import subprocess
+    import sys
+
+    from taichi_apic import checkpoint as ckpt
+    from test_checkpoint import frames_of
+    scene = os.path.join(ROOT, "scenes", "dam_break_2d.toml")
+    common = ["--grid", "64", "--res", "48x24", "--video", "none", "--quiet", "--threads", "2",
+              "--checkpoint-every", "3"]
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    for args in ([scene, "--frames", "6", "--out", a, *common], [scene, "--frames", "3", "--out", b, *common],
+                 ["--resume", b, "--frames", "6", "--quiet"]):
+        r = subprocess.run([sys.executable, "-m", "taichi_apic", "run", *args], cwd=ROOT,
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr
+    ca, cb = ckpt.load(ckpt.latest(a)), ckpt.load(ckpt.latest(b))
+    assert ca.frame == cb.frame == 6 and ca.meta["p2g_mode"] == "binned"
+    assert {"bin_row0", "bin_slab_b", "bin_slab_p", "bin_flag", "grid0_v", "grid1_v"} <= set(ca.arrays)
+    assert set(ca.arrays) == set(cb.arrays)
+    for k in ca.arrays:
+        assert np.array_equal(ca.arrays[k], cb.arrays[k]), k
+    fa, fb = frames_of(a), frames_of(b)
+    assert list(fa) == list(fb) and len(fa) == 7
+    for k in fa:
+        assert np.array_equal(fa[k], fb[k]), k

@@ -7,20 +7,28 @@ compare-and-swap loop on CPU; it is what makes P2G most of an MPM substep.  Here
    so the particles of a run of axis-0 rows are contiguous in memory.  The sort
    is stable (ranks are handed out serially in storage order), so a run sorts,
    and sums P2G, in the same order every time: CPU runs are bit-reproducible.
+   With a live count (the fluid's emitters and sinks) only the live particles at
+   the front are sorted and scattered; the dead slots behind them stay put.
 2. The grid is cut along axis 0 into ``2 T`` slabs (T = CPU threads, fewer when
    the grid has too few rows for 2 T slabs; one thread at least) holding
    about the same number of particles.  Interior slabs are at least ``W_min``
    rows wide, so two slabs of the same colour (even or odd) never write the same
-   node even after particles drift ``margin`` rows since the sort.
+   node even after particles drift ``margin`` rows since the sort.  The rule
+   covers every channel group of the grid layout: a MAC face group offset by
+   half a cell along axis 0 reaches one row below the row a particle is sorted
+   by (``row_reach``).
 3. P2G runs the even slabs in parallel (one task per slab, particles serially
    inside a task, plain ``g = g + d`` adds), then the odd slabs.
-4. G2P flags a particle that drifted more than ``margin`` rows from the row it
-   was sorted into; the host then sorts again (every few tens of substeps).
+4. G2P (the fluid: advection) flags a particle that drifted more than ``margin``
+   rows from the row it was sorted into, the fluid's emitters and sinks flag
+   every change of the live set; the host then sorts again.
 
 Taichi 1.7 hands each thread one contiguous chunk of at least 512 iterations,
 so a loop over 4 slabs would run on one thread; ``range(T * 512)`` with work on
 every 512th iteration gives exactly one task per thread.
 """
+import math
+
 import numpy as np
 import taichi as ti
 
@@ -42,14 +50,23 @@ def cpu_threads() -> int:
 
 @ti.data_oriented
 class SlabBinning:
-    def __init__(self, solver, margin: int = 2):
+    """Counting sort by cell plus slab bounds for the atomic-free P2G of ``solver``.
+
+    The solver provides ``dim, n, x, stencil, layout, real, inv_dx``, its per-particle
+    fields (``particle_fields()``, permuted by the sort) and ``p2g_particle(p, dt)``
+    (one particle's scatter, with plain adds).  ``count``: a Taichi scalar holding the
+    live particle count (live particles first), or None when all ``n`` are live."""
+
+    def __init__(self, solver, margin: int = 2, count=None):
         s = self.s = solver
         self.dim = s.dim
         self.margin = margin
+        self.count = count
+        self.has_count = count is not None
         self.T = self.slab_threads(solver, margin)
         self.NS = 2 * self.T
         self.wmin = self.min_width(solver, margin)
-        self.shape = tuple(s.grid.shape)
+        self.shape = self.key_shape(solver)
         self.rows = self.shape[0]
         self.stride0 = int(np.prod(self.shape[1:]))
         self.ncell = int(np.prod(self.shape))
@@ -67,18 +84,54 @@ class SlabBinning:
         self.sorts = 0
 
     @staticmethod
-    def min_width(solver, margin):
-        # a particle sorted into row r writes rows [r - margin, r + margin + support - 1]
-        return 2 * margin + solver.stencil.support
+    def key_shape(solver):
+        """Cells particles are sorted into: the largest sample count of any channel group per
+        axis (the collocated grid's nodes; a MAC grid's cells plus the last face row)."""
+        groups = solver.layout.groups
+        return tuple(max(g.shape[d] for g in groups) for d in range(solver.dim))
+
+    @staticmethod
+    def row_reach(solver):
+        """(lo, hi): the axis-0 rows, relative to the row r a particle is sorted by (its
+        stencil's first node at offset 0), that any channel group's stencil writes.
+
+        A group sampled at offset o (cells) along axis 0 has its first node at
+        floor(X - shift - o) = r + floor(f - o), f in [0, 1): r - o for an integral o, else
+        r + floor(-o) or r + ceil(-o); the stencil then covers ``support`` rows.  Collocated:
+        (0, support - 1); MAC (faces at o = 0 and 0.5): (-1, support - 1)."""
+        lo = hi = None
+        for g in solver.layout.groups:
+            o = float(g.offset[0])
+            a, b = math.floor(-o), math.ceil(-o)
+            lo = a if lo is None else min(lo, a)
+            hi = b if hi is None else max(hi, b)
+        return lo, hi + solver.stencil.support - 1
+
+    @classmethod
+    def min_width(cls, solver, margin):
+        """Rows an interior slab needs so that its two neighbours (same colour) never write one
+        row: a particle sorted into row r writes rows [r + lo - margin, r + hi + margin] (it
+        may drift ``margin`` rows before the re-sort), so hi - lo + 2 margin separate the
+        slabs on either side; one row more is kept spare.  Collocated: 2 margin + support."""
+        lo, hi = cls.row_reach(solver)
+        return hi - lo + 2 * margin + 1
 
     @classmethod
     def slab_threads(cls, solver, margin: int = 2) -> int:
         """Parallel slab tasks: the CPU threads, or fewer on a grid too short for 2 T slabs."""
-        return min(cpu_threads(), solver.grid.shape[0] // (2 * cls.min_width(solver, margin)))
+        return min(cpu_threads(), cls.key_shape(solver)[0] // (2 * cls.min_width(solver, margin)))
 
     @classmethod
     def fits(cls, solver, margin: int = 2) -> bool:
         return cls.slab_threads(solver, margin) >= 1
+
+    @ti.func
+    def live(self):
+        """Particles to sort and scatter: all n, or the live count at the front."""
+        n = self.n
+        if ti.static(self.has_count):
+            n = self.count[None]
+        return n
 
     @ti.func
     def cell_of(self, x):
@@ -93,12 +146,12 @@ class SlabBinning:
     def sort_kernel(self):
         for c in self.cell_count:
             self.cell_count[c] = 0
-        for p in self.key:
+        for p in range(self.live()):
             self.key[p] = self.cell_of(self.s.x[p])
         for _ in range(1):
             # serial, stable ranks: within a cell particles keep their storage order, so the
             # sort (and P2G's summation order) is the same in every run (bit-identical resume)
-            for p in range(self.n):
+            for p in range(self.live()):
                 k = self.key[p]
                 self.rank[p] = self.cell_count[k]
                 self.cell_count[k] += 1
@@ -129,12 +182,12 @@ class SlabBinning:
                 self.slab_b[jj] = ti.min(self.slab_b[jj], self.slab_b[jj + 1] - self.wmin)
             for jj in range(NS + 1):
                 self.slab_p[jj] = self.cell_start[ti.min(ti.max(self.slab_b[jj], 0), R) * self.stride0]
-        for p in self.key:
+        for p in range(self.live()):
             d = self.cell_start[self.key[p]] + self.rank[p]
             for k in ti.static(range(len(self.fields))):
                 self.tmps[k][d] = self.fields[k][p]
             self.row0[d] = self.key[p] // self.stride0
-        for p in self.key:
+        for p in range(self.live()):
             for k in ti.static(range(len(self.fields))):
                 self.fields[k][p] = self.tmps[k][p]
         self.flag[None] = 0
@@ -148,14 +201,26 @@ class SlabBinning:
             self.sort()
 
     @ti.func
+    def request_sort(self):
+        """The live set changed (a particle emitted or removed): sort before the next P2G."""
+        self.flag[None] = 1
+
+    @ti.func
+    def scatter_colour(self, colour, dt):
+        """The slabs of one colour (0: even, 1: odd) in parallel, one task per slab, particles
+        serially inside it: P2G with plain adds.  ``colour`` may be a kernel argument, so a
+        caller that launches the two colours separately compiles the scatter once."""
+        for it in range(self.T * TASK):
+            if it % TASK == 0:
+                sl = 2 * (it // TASK) + colour
+                for p in range(self.slab_p[sl], self.slab_p[sl + 1]):
+                    self.s.p2g_particle(p, dt)
+
+    @ti.func
     def scatter(self, dt):
         """Even slabs in parallel, then odd slabs: P2G with plain adds."""
         for colour in ti.static(range(2)):
-            for it in range(self.T * TASK):
-                if it % TASK == 0:
-                    sl = 2 * (it // TASK) + colour
-                    for p in range(self.slab_p[sl], self.slab_p[sl + 1]):
-                        self.s.p2g_particle(p, dt)
+            self.scatter_colour(colour, dt)
 
     @ti.func
     def check_drift(self, p, x):

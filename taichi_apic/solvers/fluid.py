@@ -9,6 +9,11 @@ C_p is the APIC affine vector c_ap of component a.  One substep::
                  FLUID = holds a particle, AIR = the rest
     clear_grid   m_f = 0, (m u)_f = 0 on every face (and FLIP's u_old)
     p2g          (m u)_af += w_afp m_p (u_ap + c_ap . (x_af - x_p)),  m_af += w_afp m_p
+                 (CPU: binned, atomic-free -- live particles kept sorted by cell, the grid
+                 cut into slabs along axis 0, even slabs scattered in parallel with plain
+                 adds, then odd ones; re-sorted when advection moved a particle more than
+                 the binning's margin or an emitter or sink changed the live set.  GPU:
+                 float atomics)
     grid_update  u_f = (m u)_f / m_f;  FLIP: u_old = u_f;  u_f += dt g_a;
                  faces touching a SOLID cell: u_f = 0 (static solids, normal part; 'separate'
                  solids only remove the part into the solid, so the fluid may leave them);
@@ -89,7 +94,12 @@ The slack keeps jittered sampling noise out: a tank at rest stays at rest to
 1e-7 m/s.  ``scene.pressure.volume_correction`` sets kappa (0 = off).
 
 Every stage body is a ``ti.func`` called by one small kernel, one kernel per
-stage (profiling, per-stage timing).
+stage (profiling, per-stage timing); the binned P2G launches one per slab colour.
+
+Reproducibility.  With the binned P2G a CPU run sums every face in the same order
+whatever the thread count's scheduling (the sort is stable, each slab is one serial
+task), and the pressure solver's dot products are summed in fixed blocks, so two runs
+with the same thread count give the same particles bit for bit.
 """
 
 import math
@@ -193,8 +203,7 @@ class FluidSolver:
             from taichi_apic.scene.loader import SceneError
             raise SceneError(scene.source, "max_particles", f"{n} is below the {n0} particles the bodies start with",
                              f"max_particles >= {n0} (or leave it out for the default capacity)")
-        # P2G into faces always uses float atomics (no binned/coloured path for MAC yet)
-        self.p2g_mode = "atomic"
+        self.p2g_mode = p2g_mode
 
         # -- material: one density (water only, checked by the loader) ------------
         used = sorted(set(int(k) for k in seeded.material)
@@ -229,7 +238,7 @@ class FluidSolver:
         self.layout = GridLayout("mac", dim, self.cells, self.dx, real,
                                  need_old=self.scheme == "flip")
         self.transfer = Transfer(self.scheme, self.layout, self.stencil,
-                                 scene.transfer.flip_alpha, atomic=True)
+                                 scene.transfer.flip_alpha, atomic=p2g_mode != "binned")
         # the same transfer code as a plain interpolator (RK2 advection): PIC's G2P velocity
         self.sampler = Transfer("pic", self.layout, self.stencil, atomic=True)
         self.flip = self.transfer.flip
@@ -269,6 +278,19 @@ class FluidSolver:
         self.last_solve = None
         self.last_dt = 0.0
 
+        # binned (atomic-free) P2G on CPU: particles sorted by cell, slabs of one colour
+        # scattered in parallel with plain adds (solvers/binning.py); float atomics otherwise
+        self.binning = None
+        self.binned = False
+        if p2g_mode == "binned":
+            from taichi_apic.solvers.binning import SlabBinning
+            if SlabBinning.fits(self):
+                self.binning = SlabBinning(self, count=self.n_active)
+                self.binned = True
+            else:
+                self.p2g_mode = "atomic"
+                self.transfer.atomic = True
+
         self.init_solids()
         self.em = self.build_emitters() if self.emitters else []
         self.has_sources = any(e.set_velocity for e in self.em)
@@ -301,6 +323,8 @@ class FluidSolver:
             self.emitted_energy[None] = 0
             if self.em:
                 self.emit_acc.fill(0)
+        if self.binning is not None:
+            self.binning.sort()
         self.measure_speed()
 
     def build_emitters(self):
@@ -609,11 +633,17 @@ class FluidSolver:
                     f.v_old[I] = 0
 
     @ti.func
-    def p2g_body(self):
-        """(m u)_af += w_afp m_p (u_ap + c_ap . (x_af - x_p)), m_af += w_afp m_p (float atomics)."""
+    def p2g_particle(self, p, dt):
+        """(m u)_af += w_afp m_p (u_ap + c_ap . (x_af - x_p)), m_af += w_afp m_p for particle p
+        (float atomics, or plain adds in the binned scatter; dt is unused: no force term)."""
         G = ti.Matrix.zero(self.real, self.dim, self.dim)
+        self.transfer.p2g(self.x[p], self.m[p], self.v[p], self.C[p], G, False)
+
+    @ti.func
+    def p2g_body(self):
+        """Every live particle's P2G in one parallel loop (float atomics)."""
         for p in range(self.live()):
-            self.transfer.p2g(self.x[p], self.m[p], self.v[p], self.C[p], G, False)
+            self.p2g_particle(p, 0)
 
     @ti.func
     def grid_update_body(self, dt):
@@ -854,6 +884,8 @@ class FluidSolver:
                     v[k] = ti.min(v[k], 0.0)
             self.x[p] = x1
             self.v[p] = v
+            if ti.static(self.binned):
+                self.binning.check_drift(p, x1)
 
     @ti.func
     def emit_body(self, t, dt):
@@ -916,6 +948,8 @@ class FluidSolver:
                                     self.m[n] = mass
                                     self.mat[n] = e.mat
                                     self.n_active[None] = n + 1
+                                    if ti.static(self.binned):
+                                        self.binning.request_sort()
                                     e.occ[s] = 1
                                     budget -= 1
                                     self.tally[0] += 1
@@ -951,6 +985,9 @@ class FluidSolver:
                     j += 1
             self.tally[1] += n - j
             self.n_active[None] = j
+            if ti.static(self.binned):
+                if j < n:
+                    self.binning.request_sort()
 
     # ------------------------------------------------------------------ stage kernels
     @ti.kernel
@@ -970,8 +1007,23 @@ class FluidSolver:
         self.clear_grid_body()
 
     @ti.kernel
-    def p2g(self):
-        self.p2g_body()
+    def p2g(self, colour: ti.i32):
+        """Atomic: every live particle.  Binned: the slabs of one colour (0 even, 1 odd)."""
+        if ti.static(self.binned):
+            self.binning.scatter_colour(colour, 0)
+        else:
+            self.p2g_body()
+
+    def p2g_stage(self):
+        """P2G: float atomics in one launch, or (binned) a re-sort if particles drifted or the
+        live set changed, then the even slabs, then the odd ones (one launch each, so the
+        scatter is compiled once, not once per colour)."""
+        if self.binning is None:
+            self.p2g(0)
+            return
+        self.binning.maybe_sort()
+        self.p2g(0)
+        self.p2g(1)
 
     @ti.kernel
     def grid_update(self, dt_: ti.f64):
@@ -1045,7 +1097,7 @@ class FluidSolver:
             calls.append(("emit", self.emit_stage))
         calls += [("mark_cells", lambda dt: self.mark_cells()),
                  ("clear_grid", lambda dt: self.clear_grid()),
-                 ("p2g", lambda dt: self.p2g()),
+                 ("p2g", lambda dt: self.p2g_stage()),
                  ("grid_update", self.grid_update)]
         if self.viscous:
             calls.append(("viscosity", self.viscosity))
@@ -1135,6 +1187,27 @@ class FluidSolver:
                 f"t = {float(self.clock()):.4g} s, so emitters stop emitting ({refused} not emitted so far, "
                 f"counted in the not_emitted column); allowed: a larger max_particles, or a sink")
 
+    def particle_fields(self):
+        """Every per-particle field (what the binned P2G's sort permutes)."""
+        return [self.x, self.v, self.C, self.m, self.mat]
+
+    def checkpoint_fields(self):
+        """name -> field: all state a substep carries over (what checkpoints store and restore).
+
+        Particles in their current (sorted) order, the max speed the next dt comes from, the
+        face velocities (for inspection: clear_grid zeroes them before P2G), emitter and sink
+        state, and for the binned P2G the binning state (rows particles were sorted into,
+        slab bounds, the re-sort flag), so a restored run scatters in the same order."""
+        out = {k: getattr(self, k) for k in ("x", "v", "C", "m", "mat")}
+        out["vmax2"] = self.vmax2
+        for i, g in enumerate(self.layout.groups):
+            out[f"grid{i}_v"] = g.v
+        out.update(self.extra_state_fields())
+        if self.binning is not None:
+            b = self.binning
+            out.update(bin_row0=b.row0, bin_slab_b=b.slab_b, bin_slab_p=b.slab_p, bin_flag=b.flag)
+        return out
+
     def extra_state_fields(self) -> dict:
         """Device state of emitters and sinks for checkpoints (empty without them)."""
         if not self.dynamic:
@@ -1150,6 +1223,8 @@ class FluidSolver:
             getattr(self, name).copy_from(getattr(other, name))
         for name, f in self.extra_state_fields().items():
             f.copy_from(other.extra_state_fields()[name])
+        if self.binning is not None:
+            self.binning.sort()
         self.measure_speed()
 
     def particle_arrays(self):
