@@ -249,12 +249,12 @@ def test_viscous_taylor_green_decays_at_the_viscous_rate():
 @pytest.mark.parametrize("name", ["dam_break_2d", "dam_break_3d", "rotating_fluid_2d",
                                   "hydrostatic_tank_2d", "taylor_green_2d"])
 def test_fluid_scene_plan_matches_solver_stages(name):
-    """The plan ``taichi-apic check`` prints names the solver's stages, in order."""
+    """The plan ``taichi-apic check`` prints names the stages the built solver runs, in order."""
     scene = apply_overrides(load_scene(os.path.join(ROOT, "scenes", f"{name}.toml")), grid=24)
-    plan = effects.plan(scene)
-    assert plan.stage_names() == ["mark_cells", "clear_grid", "p2g", "grid_update", "project",
-                                  "extrapolate", "g2p", "advect"]
-    assert scene.solver == "fluid" and all(scene.material(b.material).model == "water" for b in scene.bodies)
+    sim = Simulation(scene)
+    assert sim.plan.stage_names() == [n for n, _ in sim.solver.stage_calls()]
+    assert sim.plan.stage_names() == ["mark_cells", "clear_grid", "p2g", "grid_update", "project",
+                                      "extrapolate", "g2p", "advect"]
 
 
 # ---------------------------------------------------------------------------------------
