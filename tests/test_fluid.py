@@ -10,7 +10,6 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from taichi_apic import effects
 from taichi_apic.scene import schema as S
 from taichi_apic.scene.loader import apply_overrides, load_scene
 from taichi_apic.simulation import Simulation
