@@ -11,6 +11,10 @@ would take for complete, whenever the process is killed:
   line without its newline (only a power cut in the middle of a write could leave
   one), and a resumed run rewrites the file, atomically, to the rows up to its
   checkpoint before appending.
+
+A write that fails (a full disk, a read-only folder) raises
+:class:`taichi_apic.atomic.OutputError` naming the file; a CSV row that could not be
+written whole is cut off again, so the file still ends at the last complete row.
 """
 from __future__ import annotations
 
@@ -21,7 +25,7 @@ import os
 
 import numpy as np
 
-from taichi_apic.atomic import atomic_target, write_atomic
+from taichi_apic import atomic
 from taichi_apic.diagnostics import COLUMNS
 
 
@@ -69,16 +73,29 @@ class DiagnosticsCSV:
                 except ValueError:
                     pass
             text = "".join(kept)
-        write_atomic(path, lambda f: f.write(text.encode("utf-8")))
-        self.fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+        data = text.encode("utf-8")
+        atomic.write_atomic(path, lambda f: f.write(data))
+        self.fd = None
+        with atomic.reporting(path):
+            self.fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+        self.size = len(data)                # bytes of complete rows in the file
 
     def write(self, row: dict):
         vals = [(f"{row[k]:.9g}" if isinstance(row[k], float) else row[k]) for k in COLUMNS]
         data = _csv_line(vals).encode()
-        n = os.write(self.fd, data)          # one write of the whole line
-        while n < len(data):                 # (a regular file takes it whole; be safe anyway)
-            n += os.write(self.fd, data[n:])
-        os.fsync(self.fd)
+        try:
+            n = os.write(self.fd, data)          # one write of the whole line
+            while n < len(data):                 # (a regular file takes it whole; be safe anyway)
+                n += os.write(self.fd, data[n:])
+            os.fsync(self.fd)
+        except OSError as e:
+            # a full disk can take part of the line: cut it off, so the file ends at a row end
+            try:
+                os.ftruncate(self.fd, self.size)
+            except OSError:
+                pass
+            raise atomic.OutputError(self.path, e) from None
+        self.size += len(data)
 
     def close(self):
         if self.fd is not None:
@@ -128,14 +145,15 @@ class FrameRenderer:
 class ParticleExporter:
     def __init__(self, out_dir: str, fmt: str):
         self.dir = os.path.join(out_dir, "particles")
-        os.makedirs(self.dir, exist_ok=True)
+        with atomic.reporting(self.dir):
+            os.makedirs(self.dir, exist_ok=True)
         self.fmt = fmt
 
     def write(self, frame: int, parts):
         """``particles/NNNNN.ply|vtu``, written under a hidden temporary name and renamed."""
         from taichi_apic.export import write_particles
         path = os.path.join(self.dir, f"{frame:05d}.{self.fmt}")
-        with atomic_target(path, suffix=f".tmp.{self.fmt}") as tmp:
+        with atomic.reporting(path), atomic.atomic_target(path, suffix=f".tmp.{self.fmt}") as tmp:
             write_particles(tmp, parts["x"], parts["v"], parts["material"])
 
 

@@ -14,7 +14,7 @@ from typing import Dict, Optional
 
 import numpy as np
 
-from taichi_apic.atomic import atomic_target
+from taichi_apic import atomic
 
 VIDEO_KINDS = ("mp4", "gif", "none")
 _FRAME_NAME = re.compile(r"(\d{5,})\.png")
@@ -39,8 +39,12 @@ def write_png_atomic(path, image: np.ndarray) -> Path:
 
     img = _check_image(image)
     path = Path(path)
-    with atomic_target(path, ".png.tmp") as tmp:
-        iio.imwrite(tmp, img, extension=".png")
+    # encoded in memory, written with a plain write: a full disk fails that write alone (an
+    # imageio plugin left open on a failed file reports it again, as a traceback, when collected)
+    data = iio.imwrite("<bytes>", img, extension=".png")
+    with atomic.reporting(path), atomic.atomic_target(path, ".png.tmp") as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
     return path
 
 
@@ -58,6 +62,31 @@ def ffmpeg_exe() -> str:
         raise RuntimeError(f"MP4 output needs ffmpeg, but none was found ({exc}); install "
                            "imageio-ffmpeg with its bundled binary, set IMAGEIO_FFMPEG_EXE "
                            "to an ffmpeg executable, or use video = 'gif' or 'none'") from exc
+
+
+def mp4_complete(path) -> bool:
+    """Whether an MP4 file's top-level boxes are whole and include ``moov`` and ``mdat``."""
+    try:
+        size = os.path.getsize(path)
+        seen, off = set(), 0
+        with open(path, "rb") as f:
+            while off < size:
+                f.seek(off)
+                head = f.read(8)
+                if len(head) < 8:
+                    return False
+                n = int.from_bytes(head[:4], "big")
+                if n == 1:
+                    n = int.from_bytes(f.read(8), "big")
+                elif n == 0:
+                    n = size - off
+                if n < 8 or off + n > size:
+                    return False
+                seen.add(head[4:8])
+                off += n
+    except OSError:
+        return False
+    return {b"moov", b"mdat"} <= seen
 
 
 def _pad_even(img: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -92,7 +121,8 @@ class FrameWriter:
             ffmpeg_exe()
         self.out_dir = Path(out_dir)
         self.frames_dir = self.out_dir / "frames"
-        self.frames_dir.mkdir(parents=True, exist_ok=True)
+        with atomic.reporting(self.frames_dir):
+            self.frames_dir.mkdir(parents=True, exist_ok=True)
         self.video, self.fps, self.name = video, fps, name
         self._frames: Dict[int, Path] = {}
         if include_existing:
@@ -130,13 +160,36 @@ class FrameWriter:
             return None
         paths = [self._frames[k] for k in sorted(self._frames)]
         target = self.out_dir / f"{self.name}.{self.video}"
-        with atomic_target(target, f".tmp.{self.video}") as tmp:
-            if self.video == "mp4":
-                self._write_mp4(Path(tmp), paths)
-            else:
-                self._write_gif(Path(tmp), paths)
+        try:
+            with atomic.reporting(target), atomic.atomic_target(target, f".tmp.{self.video}") as tmp:
+                if self.video == "mp4":
+                    self._write_mp4(Path(tmp), paths)
+                else:
+                    self._write_gif(Path(tmp), paths)
+        except atomic.OutputError as e:
+            raise self._video_error(target, e) from None
         self._result = target
         return target
+
+    def discard(self) -> None:
+        """Close without making the video (the frames stay): after a failed write."""
+        self._closed = True
+
+    def _video_error(self, target: Path, e: "atomic.OutputError") -> "atomic.OutputError":
+        """One line for a failed video: imageio-ffmpeg reports a full disk as a broken pipe
+        (an IOError holding the whole ffmpeg command line), so look at the disk itself."""
+        import errno
+        import shutil
+        if e.errno is None or e.errno == errno.EPIPE:
+            try:
+                free = shutil.disk_usage(self.out_dir).free
+            except OSError:
+                free = None
+            if free is not None and free < 4 * 1024 * 1024:
+                return atomic.OutputError(target, OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)))
+            first = (e.strerror or "").split(" FFMPEG COMMAND:")[0].strip() or "the video encoder failed"
+            return atomic.OutputError(target, OSError(e.errno, first[:300]))
+        return e
 
     def __enter__(self):
         return self
@@ -150,7 +203,12 @@ class FrameWriter:
     # ------------------------------------------------------------------ encoders
     def _write_mp4(self, tmp: Path, paths) -> None:
         """H.264 (libx264, yuv420p, imageio quality 7) through imageio's ffmpeg plugin,
-        frames streamed one at a time, cropped/padded to the first frame's even size."""
+        frames streamed one at a time, cropped/padded to the first frame's even size.
+
+        imageio does not pass on ffmpeg's exit status (a full disk while ffmpeg writes the
+        MP4's index goes unreported), so the finished file is checked: OSError unless its
+        top-level boxes are whole and hold the index (``moov``) and the data (``mdat``).
+        ffmpeg itself is kept quiet; a failure is reported here, in one line."""
         import imageio.v2 as iio2
         import imageio.v3 as iio
 
@@ -159,13 +217,15 @@ class FrameWriter:
         height, width = first.shape[0] + first.shape[0] % 2, first.shape[1] + first.shape[1] % 2
         writer = iio2.get_writer(tmp, format="FFMPEG", mode="I", fps=self.fps, codec="libx264",
                                  pixelformat="yuv420p", quality=7, macro_block_size=1,
-                                 ffmpeg_log_level="error")
+                                 ffmpeg_log_level="quiet")
         try:
             writer.append_data(_pad_even(first, height, width))
             for p in paths[1:]:
                 writer.append_data(_pad_even(iio.imread(p), height, width))
         finally:
             writer.close()
+        if not mp4_complete(tmp):
+            raise OSError("ffmpeg did not finish the MP4 (its index is missing)")
 
     def _write_gif(self, tmp: Path, paths) -> None:
         """Animated GIF through imageio (Pillow): 1000/fps ms a frame, loop = 0 (forever).
@@ -175,4 +235,6 @@ class FrameWriter:
         frames = [iio.imread(p)[..., :3] for p in paths]
         h, w = frames[0].shape[:2]
         frames = [_pad_even(f, h, w) if f.shape[:2] != (h, w) else f for f in frames]
-        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000.0 / self.fps, loop=0)
+        data = iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=1000.0 / self.fps, loop=0)
+        with open(tmp, "wb") as f:      # encoded in memory (see write_png_atomic), one plain write
+            f.write(data)
