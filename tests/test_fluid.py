@@ -350,3 +350,82 @@ def test_binned_fluid_resume_with_two_threads_is_bit_identical(tmp_path):
     assert list(fa) == list(fb) and len(fa) == 7
     for k in fa:
         assert np.array_equal(fa[k], fb[k]), k
+
+
+# ---------------------------------------------------------------------------------------
+# Velocity extrapolation restricted to the particles' box
+# ---------------------------------------------------------------------------------------
+def extrapolate_numpy(solver, vels):
+    """The full-grid extrapolation (every face, every round), in numpy f64: faces with a
+    FLUID side known, ``layers`` rounds of means of known neighbours (summed in the kernel's
+    order), unknown faces 0, extrapolated air | solid faces through solid_face ('slip' and
+    'separate' only: no sources, no no-slip solids)."""
+    from taichi_apic.solvers.pressure import AIR, SOLID
+    ct = solver.cell_type.to_numpy()
+    st = solver.static_type.to_numpy()
+    dim = solver.dim
+    out = []
+    for c, v0 in zip(solver.chan, vels):
+        a = c.a
+        v = v0.astype(np.float64).copy()
+        shape = v.shape
+        pad_ct = np.pad(ct, [(1, 1) if d == a else (0, 1) for d in range(dim)], constant_values=SOLID)
+        pad_st = np.pad(st, [(1, 1) if d == a else (0, 1) for d in range(dim)], constant_values=SOLID)
+        # left cell of face I is cell I - e_a (pad index I), right cell is I (pad index I + 1)
+        sl_l = tuple(slice(0, shape[d]) for d in range(dim))
+        sl_r = tuple(slice(1, shape[d] + 1) if d == a else slice(0, shape[d]) for d in range(dim))
+        known = (pad_ct[sl_l] == FLUID) | (pad_ct[sl_r] == FLUID)
+        layer = np.where(known, 0, 1 << 20)
+        for k in range(1, solver.layers + 1):
+            s = np.zeros(shape)
+            n = np.zeros(shape, int)
+            for d in range(dim):
+                for sg in (-1, 1):
+                    lp = np.pad(layer, [(1, 1) if e == d else (0, 0) for e in range(dim)], constant_values=1 << 30)
+                    vp = np.pad(v, [(1, 1) if e == d else (0, 0) for e in range(dim)])
+                    sl = tuple(slice(1 + sg, shape[e] + 1 + sg) if e == d else slice(None) for e in range(dim))
+                    use = lp[sl] < k
+                    s = s + np.where(use, vp[sl], 0.0)
+                    n += use
+            new = (layer == 1 << 20) & (n > 0)
+            v = np.where(new, s / np.maximum(n, 1), v)
+            layer = np.where(new, k, layer)
+        v = np.where(layer == 1 << 20, 0.0, v)
+        sL, sR = pad_st[sl_l], pad_st[sl_r]
+        ext = (layer > 0) & (layer < 1 << 20) & ((sL != AIR) != (sR != AIR))
+        sep_l, sep_r = sL == 4, sR == 4                        # fluid.SEPARATE
+        v = np.where(ext & (sL != AIR), np.where(sep_l, np.maximum(v, 0.0), 0.0), v)
+        v = np.where(ext & (sR != AIR), np.where(sep_r, np.minimum(v, 0.0), 0.0), v)
+        out.append(v)
+    return out
+
+
+@pytest.mark.parametrize("boundary", ["separate", "slip"])
+def test_extrapolation_in_the_particle_box_matches_the_full_grid_sweep(boundary):
+    """The extrapolation visits only the faces within layers + 1 of the particles' box; after
+    a few dam-break steps (f64) its grid velocity is the full-grid sweep's bit for bit,
+    including the zeros far from the fluid, and the box is the particles' cells."""
+    sc = dam_break()
+    from dataclasses import replace
+    sc = replace(sc, domain=replace(sc.domain, boundary=boundary))
+    sim = Simulation(sc, precision="f64")
+    s = sim.solver
+    for _ in range(3):
+        sim.advance_frame()
+    calls = dict(s.stage_calls())
+    dt = 1e-3
+    for name in ("mark_cells", "clear_grid", "p2g", "grid_update", "project"):
+        calls[name](dt)
+    cells = np.floor(s.x.to_numpy() / s.dx).astype(int)
+    box = s.box.to_numpy()
+    assert np.array_equal(box[0], cells.min(axis=0)) and np.array_equal(box[1], cells.max(axis=0))
+    assert box[1][1] + 2 * s.layers < s.cells[1]             # the box leaves faces out
+    before = [c.v.to_numpy() for c in s.chan]
+    for c in s.chan:                                          # stale values outside the band
+        c.layer.fill(0)
+    ref = extrapolate_numpy(s, before)
+    s.extrapolate()
+    for c, r in zip(s.chan, ref):
+        got = c.v.to_numpy()
+        assert np.array_equal(got, r), (c.a, np.abs(got - r).max())
+        assert (np.abs(r) > 0).sum() > (np.abs(before[c.a]) > 0).sum()   # it did extrapolate

@@ -119,6 +119,8 @@ from taichi_apic.transfers import Transfer
 NOSLIP = 3            # static cell type: a solid with the 'sticky' (no-slip) condition
 SEPARATE = 4          # static cell type: a solid the fluid may leave ('separate')
 UNKNOWN = 1 << 20     # extrapolation layer of a face that holds no velocity yet
+NO_BOX = 1 << 28      # bounds of an empty particle box (lo = NO_BOX, hi = -NO_BOX)
+_PBLOCK = 4096        # particles per block of mark_cells' box reduction
 MIN_WALL = {1: 1, 2: 1, 3: 2}   # wall cells the stencil needs, per B-spline order
 VOLUME_CORRECTION = 20.0  # default rate (1/s) of the particle-volume drift correction
 PACKING_SLACK = 0.25      # over-packing below this fraction is left alone (sampling noise)
@@ -262,6 +264,11 @@ class FluidSolver:
         # extrapolation rounds: the stencil's reach from a fluid cell (order layers
         # along the diagonal of the stencil) plus one for the RK2 midpoint
         self.layers = order + 2
+        # the cells holding particles (and nozzle cells): lo, hi per axis (inclusive), from
+        # mark_cells; extrapolation only visits faces within layers + 1 faces of this box
+        self.box = ti.field(ti.i32, (2, dim))
+        self.box_part = ti.field(ti.i32, (2, dim, (n + _PBLOCK - 1) // _PBLOCK))
+        self.src_box = None     # nozzles' cells: (lo, hi) per axis, fixed at set-up
 
         # -- cells and pressure ---------------------------------------------------------
         ps = PressureSettings(scene)
@@ -394,6 +401,9 @@ class FluidSolver:
                 src[inside & (static == AIR) & (src < 0)] = e.index
         self.src_cell = ti.field(ti.i32, self.cells)
         self.src_cell.from_numpy(src)
+        if (src >= 0).any():
+            idx = np.argwhere(src >= 0)
+            self.src_box = (tuple(int(c) for c in idx.min(axis=0)), tuple(int(c) for c in idx.max(axis=0)))
         self.em_on = ti.field(ti.i32, len(em))
         self.em_count = ti.field(ti.i32, len(em))      # particles in the emitter's lattice cells
         self.em_v = ti.Vector.field(dim, self.real, len(em))
@@ -617,10 +627,36 @@ class FluidSolver:
                     t = SOLID               # an inflow boundary: Neumann, u_f = the nozzle velocity
             self.cell_type[I] = t
         hi = ti.Vector([c - 1 for c in ti.static(self.cells)])
-        for p in range(self.live()):
-            I = ti.min(ti.max(ti.floor(self.x[p] * self.real(self.inv_dx)).cast(ti.i32), 0), hi)
-            if self.cell_type[I] == AIR:
-                self.cell_type[I] = FLUID
+        # blocks of particles, each with its own bounding box of cells (no atomics: the
+        # box is exact whatever the schedule), then the blocks' boxes combined serially
+        n = self.live()
+        nb = (n + _PBLOCK - 1) // _PBLOCK
+        ti.loop_config(block_dim=1)
+        for b in range(nb):
+            blo = ti.Vector([NO_BOX] * self.dim)
+            bhi = ti.Vector([-NO_BOX] * self.dim)
+            for p in range(b * _PBLOCK, ti.min((b + 1) * _PBLOCK, n)):
+                I = ti.min(ti.max(ti.floor(self.x[p] * self.real(self.inv_dx)).cast(ti.i32), 0), hi)
+                if self.cell_type[I] == AIR:
+                    self.cell_type[I] = FLUID
+                blo = ti.min(blo, I)
+                bhi = ti.max(bhi, I)
+            for d in ti.static(range(self.dim)):
+                self.box_part[0, d, b] = blo[d]
+                self.box_part[1, d, b] = bhi[d]
+        for _ in range(1):
+            lo = ti.Vector([NO_BOX] * self.dim)
+            up = ti.Vector([-NO_BOX] * self.dim)
+            if ti.static(bool(self.src_box)):
+                lo = ti.Vector([c for c in ti.static(self.src_box[0])])
+                up = ti.Vector([c for c in ti.static(self.src_box[1])])
+            for b in range(nb):
+                for d in ti.static(range(self.dim)):
+                    lo[d] = ti.min(lo[d], self.box_part[0, d, b])
+                    up[d] = ti.max(up[d], self.box_part[1, d, b])
+            for d in ti.static(range(self.dim)):
+                self.box[0, d] = lo[d]
+                self.box[1, d] = up[d]
 
     @ti.func
     def clear_grid_body(self):
@@ -792,11 +828,40 @@ class FluidSolver:
                           ti.f64(self.rho * self.dx ** self.dim) * ti.cast(self.pressure.p[I], ti.f64) * w)
 
     @ti.func
+    def band(self, f: ti.template(), m):
+        """Faces of channel f within m faces of the particle box (a face's index runs from its
+        lower cell to one past its upper one): (lo, extents, count).  No face outside the box
+        widened by ``layers`` is known or becomes known, and every face with mass lies within
+        the stencil's reach (at most 2 faces) of a particle's cell, so the extrapolation's
+        passes visit only ``band(f, layers + 1)`` and leave the zero velocity elsewhere."""
+        lo = ti.Vector.zero(ti.i32, self.dim)
+        ext = ti.Vector.zero(ti.i32, self.dim)
+        count = 1
+        for d in ti.static(range(self.dim)):
+            lo[d] = ti.max(self.box[0, d] - m, 0)
+            ext[d] = ti.max(ti.min(self.box[1, d] + 1 + m, f.shape[d] - 1) + 1 - lo[d], 0)
+            count *= ext[d]
+        return lo, ext, count
+
+    @ti.func
+    def band_face(self, lo, ext, t):
+        """Face number t of a band (row-major, the last axis fastest)."""
+        I = ti.Vector.zero(ti.i32, self.dim)
+        r = t
+        for dd in ti.static(range(self.dim)):
+            d = ti.static(self.dim - 1 - dd)
+            I[d] = lo[d] + r % ext[d]
+            r = r // ext[d]
+        return I
+
+    @ti.func
     def extrapolate_start_body(self):
-        """Faces with a FLUID side are known (layer 0), all others unknown."""
+        """Faces with a FLUID side are known (layer 0), all others unknown (in the band)."""
         for f in ti.static(self.chan):
             a = ti.static(f.a)
-            for I in ti.grouped(f.v):
+            lo, ext, count = self.band(f, self.layers + 1)
+            for t in range(count):
+                I = self.band_face(lo, ext, t)
                 lay = UNKNOWN
                 if self.type_at(I - self.unit(a)) == FLUID or self.type_at(I) == FLUID:
                     lay = 0
@@ -809,9 +874,13 @@ class FluidSolver:
     def extrapolate_layer_body(self, k):
         """Round k: an unknown face with neighbours known before this round (same
         component, 2 dim face neighbours) takes their mean and becomes layer k.  Reads
-        only faces of layer < k and writes only unknown ones, so one pass is race-free."""
+        only faces of layer < k and writes only unknown ones, so one pass is race-free.
+        Layer-k faces lie within k faces of the particle box; their neighbours within k + 1,
+        where extrapolate_start set the layers."""
         for f in ti.static(self.chan):
-            for I in ti.grouped(f.v):
+            lo, ext, count = self.band(f, k)
+            for t in range(count):
+                I = self.band_face(lo, ext, t)
                 if f.layer[I] == UNKNOWN:
                     s = ti.cast(0.0, self.real)
                     c = 0
@@ -829,10 +898,13 @@ class FluidSolver:
     @ti.func
     def extrapolate_finish_body(self):
         """Faces still unknown get 0; extrapolated air | solid faces lose the part into the
-        solid (0 for slip walls); no-slip solids zero every extrapolated face beside them."""
+        solid (0 for slip walls); no-slip solids zero every extrapolated face beside them.
+        (Faces outside the band hold no mass, so grid_update left them at 0 already.)"""
         for f in ti.static(self.chan):
             a = ti.static(f.a)
-            for I in ti.grouped(f.v):
+            lo, ext, count = self.band(f, self.layers + 1)
+            for t in range(count):
+                I = self.band_face(lo, ext, t)
                 lay = f.layer[I]
                 if lay == UNKNOWN:
                     f.v[I] = 0.0
