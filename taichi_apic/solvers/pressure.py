@@ -45,7 +45,8 @@ serially, all of them in one launch: a parallel loop over a few thousand cells c
 more in thread hand-off than it saves, and far more when other processes compete
 for the cores.  A grid whose finest level is small (e.g. 128^2, 32^3) runs the whole
 solve -- every CG iteration and V-cycle -- in one kernel launch; otherwise one MGPCG
-iteration is 2 launches per parallel level + 1 for all the small levels + 2 for CG,
+iteration is 2 launches per parallel level + 1 for all the small levels + 1 for CG
+(the CG update shares a launch with level 0's down-step),
 and one CG or Jacobi iteration 2 or 1.  Set-up (copy-in, coarse levels, region
 labels) adds about 5 + (parallel levels) launches per solve.
 
@@ -706,6 +707,19 @@ def _k_mg_down(V: nd2, F: nd1, Lt: nd2, link: nd2, l: ti.i32, scale: ti.f64,
 
 
 @ti.kernel
+def _k_update_down(V: nd2, F: nd1, Lt: nd2, link: nd2, acc: nd2, drow: ti.i32, alpha: ti.f64,
+                   scale: ti.f64, T: ti.template(), dim: ti.template(), nu: ti.template()) -> vec2d:
+    """_k_update, then the next V-cycle's down-step of level 0 in the same launch (the CG
+    update is done when the smoothing starts: one launch and one host read fewer per
+    MGPCG iteration).  The down-step writes only _X and the coarse _B, which the stop test
+    and the true residual do not read, so an iteration that stops here loses nothing but
+    that step.  Returns (max|r|, r . r)."""
+    v = _reduce(acc, _body_update, V, F, Lt, drow, 0, ti.cast(alpha, T), T, dim, True)
+    _down(V, F, Lt, link, 0, ti.cast(scale, T), T, dim, nu)
+    return ti.Vector([v[1], v[0]])
+
+
+@ti.kernel
 def _k_mg_up(V: nd2, F: nd1, Lt: nd2, link: nd2, acc: nd2, l: ti.i32,
              T: ti.template(), dim: ti.template(), nu: ti.template(),
              with_dot: ti.template()) -> ti.f64:
@@ -985,12 +999,13 @@ class PressureSolver:
                                 converged=bool(residual <= self.tol), enclosed=enclosed)
         return self.stats
 
-    def _vcycle(self) -> float:
-        """z = M^-1 r (one V-cycle); returns r . z."""
+    def _vcycle(self, first_done=False) -> float:
+        """z = M^-1 r (one V-cycle); returns r . z.  ``first_done``: level 0's down-step
+        was already launched (with the CG update, _k_update_down)."""
         V, F, Lt, link, acc, T, dim, nu = (self.V, self.F, self.Lt, self.link, self.acc, self.T,
                                            self.dim, self.nu)
         L, ls = self.levels, self.l_serial
-        for l in range(ls):
+        for l in range(1 if first_done else 0, ls):
             _k_mg_down(V, F, Lt, link, l, self.restrict_scale, T, dim, nu)
         rz = _k_mg_tail(V, F, Lt, link, ls, L, self.restrict_scale, self.bottom_sweeps, T, dim, nu)
         for l in range(ls - 1, -1, -1):
@@ -1035,11 +1050,16 @@ class PressureSolver:
             dold, dnew = dnew, dold
             if not (dq > 0.0 and math.isfinite(dq)):
                 break  # breakdown: r is round-off (or not finite)
-            rmax, rr = _k_update(V, F, Lt, acc, dold, rz / dq, T, dim, True)
+            fused = mg and self.l_serial > 0
+            if fused:
+                rmax, rr = _k_update_down(V, F, Lt, self.link, acc, dold, rz / dq, self.restrict_scale,
+                                          T, dim, self.nu)
+            else:
+                rmax, rr = _k_update(V, F, Lt, acc, dold, rz / dq, T, dim, True)
             it += 1
             if rmax <= target or not math.isfinite(rmax):
                 break
-            rz_new = self._vcycle() if mg else rr
+            rz_new = self._vcycle(first_done=fused) if mg else rr
             beta = rz_new / rz
             rz = rz_new
         return it
