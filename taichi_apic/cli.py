@@ -1,10 +1,16 @@
 """Command line: ``taichi-apic run | check`` (also ``python -m taichi_apic``).
 
-Exit codes: 0 success, 2 bad input (scene file, flags, output folder, checkpoint),
-3 the run guard stopped a blow-up (non-finite values, particles outside the domain,
-an energy jump: frames and diagnostics written so far are kept, the last good state
-is saved as a checkpoint), 130 interrupted (Ctrl-C or SIGTERM: the state of the last
-complete frame is saved; ``taichi-apic run --resume DIR`` continues).
+Exit codes: 0 success, 2 bad input (scene file, flags, output folder, checkpoint, or a
+scene that does not fit the memory available: ``memory.py`` estimates the particles and
+the grid from the scene before anything is seeded or allocated, ``check`` prints the
+estimate, ``--max-memory SIZE`` sets the limit), 3 the run guard stopped a blow-up
+(non-finite values, particles outside the domain, an energy jump: frames and diagnostics
+written so far are kept, the last good state is saved as a checkpoint), 4 an output file
+could not be written (a full disk, a folder made read-only: one line names the file and
+the cause; the frames and CSV rows written before are complete, the newest complete
+checkpoint is kept and ``taichi-apic run --resume DIR`` continues once the cause is
+fixed), 130 interrupted (Ctrl-C or SIGTERM: the state of the last complete frame is
+saved; ``taichi-apic run --resume DIR`` continues).
 """
 from __future__ import annotations
 
@@ -19,6 +25,7 @@ import time
 
 EXIT_BAD_INPUT = 2
 EXIT_BLOWUP = 3
+EXIT_OUTPUT = 4
 
 
 EXTRA_COMMANDS = [
@@ -37,6 +44,18 @@ def _res(text):
         return int(w), int(h)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--res: {text!r} is not WIDTHxHEIGHT (e.g. 640x480)")
+
+
+def _size(text):
+    from taichi_apic.memory import parse_size
+    try:
+        return parse_size(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--max-memory: {e}")
+
+
+_MAX_MEMORY_HELP = ("memory the run may take, e.g. 8G or 500M (default: what the machine has "
+                    "available, MemAvailable and ulimit -v); a scene estimated above it is refused")
 
 
 def build_parser(argv=None) -> argparse.ArgumentParser:
@@ -71,6 +90,7 @@ def build_parser(argv=None) -> argparse.ArgumentParser:
                         "start, the end, on Ctrl-C and on a guard stop; 0: only those)")
     r.add_argument("--keep-checkpoints", type=int, default=2, metavar="K",
                    help="keep the newest K checkpoints (default 2)")
+    r.add_argument("--max-memory", type=_size, metavar="SIZE", help=_MAX_MEMORY_HELP)
 
     # further commands live in their own modules: each has add_arguments(parser) and run(args) -> int
     wanted = None
@@ -96,6 +116,8 @@ def build_parser(argv=None) -> argparse.ArgumentParser:
     c.add_argument("--flip-alpha", type=float)
     c.add_argument("--grid", type=int)
     c.add_argument("--order", type=int)
+    c.add_argument("--res", type=_res)
+    c.add_argument("--max-memory", type=_size, metavar="SIZE", help=_MAX_MEMORY_HELP)
     return p
 
 
@@ -113,25 +135,48 @@ def _load(args):
     return scene
 
 
+# seed for ``check`` (to print the exact particle count) only when the seeding is this small
+_CHECK_SEED_BYTES = 256 * 1024 ** 2
+
+
+def _memory_check(scene, args, cpu=None):
+    """The memory estimate and the limit; MemoryRefused (one line) if the run cannot fit."""
+    from taichi_apic import memory
+    est = memory.estimate(scene, cpu=cpu)
+    limit = memory.available(getattr(args, "max_memory", None))
+    memory.check(scene, est, limit)
+    return est, limit
+
+
 def cmd_check(args) -> int:
     from taichi_apic import effects
-    from taichi_apic.seeding import seed_scene
+    from taichi_apic.memory import format_bytes
     scene = _load(args)
     plan = effects.plan(scene)
-    seeded = seed_scene(scene)
+    est, limit = _memory_check(scene, args)
+    seeded = None
+    if est.setup_peak - est.runtime <= min(_CHECK_SEED_BYTES, (limit.bytes if limit else _CHECK_SEED_BYTES) / 4):
+        from taichi_apic.seeding import seed_scene
+        seeded = seed_scene(scene)
     d = scene.domain
     print(f"{scene.source}: ok — {scene.name}: {scene.description}".rstrip(": "))
     print(f"domain   {' x '.join(f'{s:g}' for s in d.size)} m, {' x '.join(map(str, d.cells))} cells "
           f"(dx = {d.dx:.4g} m), {d.boundary} walls")
-    print(f"bodies   {len(scene.bodies)} ({len(seeded.x)} particles); materials: "
+    count = f"{len(seeded.x)} particles" if seeded is not None else \
+        f"about {est.particles:.4g} particles, estimated from the shapes (not seeded)"
+    print(f"bodies   {len(scene.bodies)} ({count}); materials: "
           + ", ".join(f"{m.name} ({m.model})" for m in scene.materials))
     if scene.emitters or scene.sinks:
-        cap = effects.particle_capacity(scene, len(seeded.x))
+        n0 = len(seeded.x) if seeded is not None else int(round(est.particles))
+        cap = effects.particle_capacity(scene, n0)
         rule = "max_particles" if scene.max_particles is not None else \
             "1.25 x ppc x interior cells" if scene.emitters else "nothing is emitted"
         print(f"sources  {len(scene.emitters)} emitter(s), {len(scene.sinks)} sink(s); capacity {cap} particles ({rule})")
     print(plan.describe())
     print(f"frames   {scene.time.frames} at {scene.time.fps:g} fps ({scene.time.frames / scene.time.fps:g} s)")
+    print(f"memory   {est.describe()}"
+          + (f"; {limit.describe()} available" if limit is not None else "")
+          + ("; device fields not counted (arch " + scene.output.arch + ")" if est.device_only else ""))
     return 0
 
 
@@ -150,21 +195,29 @@ def _check_writable(out: str, flag: str, make: str = None):
 
 def _prepare_out(scene, args) -> str:
     out = args.out or os.path.join("out", scene.name)
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise UsageError(f"--out: {out} exists and is not a folder; allowed: a new or empty folder")
-    if os.path.isdir(out) and os.listdir(out) and not args.overwrite:
-        raise UsageError(f"--out: {out} already holds files; allowed: a new or empty folder, "
-                         f"or pass --overwrite")
-    _check_writable(out, "--out", make=os.path.join(out, "frames"))
-    if args.overwrite:
-        # checkpoints too: a later --resume must never pick up an older run's state
-        for sub in ("frames", "particles", "checkpoints"):
-            d = os.path.join(out, sub)
-            if os.path.isdir(d):
-                for f in os.listdir(d):
-                    os.remove(os.path.join(d, f))
-        if os.path.exists(os.path.join(out, "failure.json")):
-            os.remove(os.path.join(out, "failure.json"))
+    try:
+        if os.path.exists(out) and not os.path.isdir(out):
+            raise UsageError(f"--out: {out} exists and is not a folder; allowed: a new or empty folder")
+        if os.path.isdir(out) and os.listdir(out) and not args.overwrite:
+            raise UsageError(f"--out: {out} already holds files; allowed: a new or empty folder, "
+                             f"or pass --overwrite")
+        _check_writable(out, "--out", make=os.path.join(out, "frames"))
+        if args.overwrite:
+            # checkpoints too: a later --resume must never pick up an older run's state
+            for sub in ("frames", "particles", "checkpoints"):
+                d = os.path.join(out, sub)
+                if os.path.isdir(d):
+                    for f in os.listdir(d):
+                        p = os.path.join(d, f)
+                        if os.path.isdir(p) and not os.path.islink(p):
+                            raise UsageError(f"--overwrite: {p} is a folder, not a file of an earlier run; "
+                                             f"allowed: an output folder of taichi-apic run (move {p} away)")
+                        os.remove(p)
+            if os.path.exists(os.path.join(out, "failure.json")):
+                os.remove(os.path.join(out, "failure.json"))
+    except OSError as e:
+        raise UsageError(f"--out: cannot write to {out} ({e.strerror or e}: {e.filename or out}); "
+                         f"allowed: a writable folder")
     return out
 
 
@@ -234,6 +287,10 @@ def _check_run_options(args):
         raise UsageError(f"--keep-checkpoints: {args.keep_checkpoints} is below 1; allowed: an integer >= 1")
     if args.threads is not None and args.threads < 1:
         raise UsageError(f"--threads: {args.threads} is below 1; allowed: an integer >= 1")
+    if getattr(args, "gui", False) and sys.platform.startswith("linux") \
+            and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise UsageError("--gui: no display (neither DISPLAY nor WAYLAND_DISPLAY is set); allowed: a desktop "
+                         "session, or leave --gui out (the frames go to DIR/frames)")
 
 
 def _prepare_resume(args):
@@ -249,7 +306,7 @@ def _prepare_resume(args):
         flags = ", ".join("the scene file" if n == "scene" else "--" + n.replace("_", "-") for n in given)
         raise UsageError(f"--resume: {flags} cannot change a resumed run (it continues with the settings "
                          f"stored in its checkpoint); allowed: --frames, --threads, --quiet, "
-                         f"--checkpoint-every, --keep-checkpoints")
+                         f"--checkpoint-every, --keep-checkpoints, --max-memory")
     if not os.path.isdir(out):
         raise UsageError(f"--resume: {out} is not a folder; allowed: the output folder of an earlier run")
     path = ckpt_mod.latest(out)
@@ -260,17 +317,79 @@ def _prepare_resume(args):
         ck = ckpt_mod.load(path)
     except ckpt_mod.CheckpointError as e:
         raise UsageError(f"--resume: {e}")
-    from taichi_apic.scene.loader import tomllib   # tomli on Python < 3.11
-    source = ck.meta.get("scene_source", path)
-    scene = scene_from_dict(tomllib.loads(ck.scene_toml), source=f"{path} (scene of {source})")
+    from taichi_apic.scene.loader import SceneError, tomllib   # tomli on Python < 3.11
+    source = str(ck.meta.get("scene_source", path))
+    try:
+        frame = ck.frame
+    except (KeyError, TypeError, ValueError) as e:
+        raise _foreign(ck, f"its {_what_broke(e, 'frame counter')} does not fit") from None
+    try:
+        scene = scene_from_dict(tomllib.loads(ck.scene_toml), source=f"{path} (scene of {source})")
+    except tomllib.TOMLDecodeError as e:
+        raise _foreign(ck, f"its scene is not valid TOML ({e})") from None
+    except SceneError as e:
+        if _written_here(ck):
+            raise
+        raise _foreign(ck, f"its scene does not load here ({_reason(e)})") from None
+    # the checkpoint holds the scene as run: the scene file itself is not read again
     scene = replace(scene, source=source)
     if args.frames is not None:
-        if args.frames < ck.frame:
-            raise UsageError(f"--frames: {args.frames} is below the checkpoint's frame {ck.frame}; "
-                             f"allowed: --frames >= {ck.frame} with --resume")
+        if args.frames < frame:
+            raise UsageError(f"--frames: {args.frames} is below the checkpoint's frame {frame}; "
+                             f"allowed: --frames >= {frame} with --resume")
         scene = apply_overrides(scene, frames=args.frames)
     _check_writable(out, "--resume")
     return scene, out, ck
+
+
+def _written_here(ck) -> bool:
+    from taichi_apic import __version__
+    return ck.meta.get("package_version") == __version__
+
+
+def _reason(e: BaseException) -> str:
+    """A one-line error's reason, without its file name and its 'allowed' part."""
+    text = str(e).split("; allowed:")[0]
+    return text.split(": ", 1)[-1] if ": " in text else text
+
+
+def _what_broke(e: BaseException, default: str) -> str:
+    if isinstance(e, KeyError):
+        return f"meta data (no {e.args[0]!r})" if e.args else "meta data"
+    return default
+
+
+def _foreign(ck, detail: str) -> "UsageError":
+    """The one line for a checkpoint whose contents this version cannot use."""
+    from taichi_apic import __version__
+    v = ck.meta.get("package_version")
+    by = f"taichi-apic {v}" if v and v != __version__ else \
+        "this version of taichi-apic" if v else "an older taichi-apic that records no version"
+    detail = " ".join(str(detail).split())
+    return UsageError(f"--resume: {ck.path}: written by {by} (this is {__version__}), and {detail}; "
+                      f"allowed: a checkpoint of taichi-apic {__version__}, or start the run again "
+                      f"(taichi-apic run SCENE.toml --out DIR --overwrite)")
+
+
+def _fix_hint(e) -> str:
+    import errno
+    if getattr(e, "disk_full", False):
+        return "free space"
+    if e.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return "make the folder writable"
+    if e.errno == errno.ENOENT:
+        return "restore the output folder"
+    return "fix that"
+
+
+def _output_failure(e, out, last_frame, ckpt_path) -> str:
+    """The one line for a failed write: the file and the cause, what is kept, how to go on."""
+    kept = (f"frames 0-{last_frame} and their diagnostics are kept" if last_frame is not None
+            else "no frame of this run was written")
+    if ckpt_path is not None:
+        return (f"{e}; {kept}, the newest complete checkpoint is {ckpt_path}; {_fix_hint(e)} and "
+                f"continue with: taichi-apic run --resume {out}")
+    return f"{e}; {kept} and no checkpoint; {_fix_hint(e)} and run again with --overwrite"
 
 
 def cmd_run(args) -> int:
@@ -283,11 +402,19 @@ def cmd_run(args) -> int:
             raise UsageError("run: no scene file given; allowed: taichi-apic run SCENE.toml [options], "
                              "or taichi-apic run --resume DIR")
         scene = _load(args)
+    # before the output folder, Taichi, the seeding or any field: a scene that cannot fit
+    # the memory available is refused in one line
+    _memory_check(scene, args)
+    if ck is None:
         out = _prepare_out(scene, args)
     threads = args.threads or (ck.meta.get("threads") if ck is not None else None) or None
     from taichi_apic import runtime
     runtime.init(scene.output.arch, scene.output.precision, threads=threads)
+    if runtime.is_cpu() and scene.output.arch != "cpu":     # no GPU here: Taichi fell back to the CPU
+        _memory_check(scene, args, cpu=True)
+    from taichi_apic import __version__
     from taichi_apic import checkpoint as ckpt_mod
+    from taichi_apic.atomic import OutputError
     from taichi_apic.guard import DEFAULT_ENERGY_JUMP, Guard
     from taichi_apic.render.writer import FrameWriter
     from taichi_apic.simulation import Simulation
@@ -307,8 +434,23 @@ def cmd_run(args) -> int:
         try:
             notes = ckpt_mod.restore(sim, ck)
         except ckpt_mod.CheckpointError as e:
-            raise UsageError(f"--resume: {e}")
-        ckpt_mod.clean_after(out, ck.frame)
+            if _written_here(ck):
+                raise UsageError(f"--resume: {e}")
+            raise _foreign(ck, f"its state does not fit this version's solver ({_reason(e)})") from None
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
+            raise _foreign(ck, f"its {_what_broke(e, 'state')} does not fit") from None
+        v = ck.meta.get("package_version")
+        if v != __version__:
+            notes.append(f"the checkpoint was written by {'taichi-apic ' + v if v else 'an older taichi-apic'} "
+                         f"(this is {__version__}); its state fits, the run continues")
+        if not os.path.exists(scene.source):
+            notes.append(f"{scene.source} no longer exists: the run continues with the scene stored "
+                         f"in the checkpoint")
+        try:
+            ckpt_mod.clean_after(out, ck.frame)
+        except OSError as e:
+            print(_output_failure(OutputError(e.filename or out, e), out, ck.frame, ck.path), file=sys.stderr)
+            return EXIT_OUTPUT
     if not args.quiet:
         cap = f" (capacity {sim.capacity})" if sim.capacity != sim.n_particles else ""
         print(f"{scene.name}: {sim.n_particles} particles{cap}, {' x '.join(map(str, scene.domain.cells))} cells, "
@@ -321,15 +463,25 @@ def cmd_run(args) -> int:
     renderer = FrameRenderer(scene, sim.capacity)
     if ck is not None:
         renderer.vmax = ck.meta.get("render_vmax", renderer.vmax)
-    writer = FrameWriter(out, video=scene.output.video, fps=scene.time.fps, name=scene.name,
-                         include_existing=ck is not None)
-    csv_sink = DiagnosticsCSV(os.path.join(out, "diagnostics.csv"),
-                              keep_through=ck.frame if ck is not None else None)
-    exporter = ParticleExporter(out, scene.output.export) if scene.output.export != "none" else None
+    try:
+        writer = FrameWriter(out, video=scene.output.video, fps=scene.time.fps, name=scene.name,
+                             include_existing=ck is not None)
+        csv_sink = DiagnosticsCSV(os.path.join(out, "diagnostics.csv"),
+                                  keep_through=ck.frame if ck is not None else None)
+        exporter = ParticleExporter(out, scene.output.export) if scene.output.export != "none" else None
+    except OutputError as e:
+        print(_output_failure(e, out, ck.frame if ck is not None else None, ckpt_mod.latest(out)),
+              file=sys.stderr)
+        return EXIT_OUTPUT
     gui = None
     if args.gui:
         from taichi_apic.playground import Playground
-        gui = Playground(sim, renderer)
+        try:
+            gui = Playground(sim, renderer)
+        except RuntimeError as e:       # Taichi could not open its window
+            csv_sink.close()
+            raise UsageError(f"--gui: {' '.join(str(e).split())[:300]}; allowed: a desktop session, "
+                             f"or leave --gui out") from None
         sim = gui.sim
     # the playground swaps simulations ('t', 'r') and its pull adds energy: no checkpoints there
     guard = Guard(sim, energy_jump=0.0 if gui is not None else DEFAULT_ENERGY_JUMP)
@@ -341,8 +493,14 @@ def cmd_run(args) -> int:
                                       threads=cpu_threads() if runtime.is_cpu() else 0)
     wall0 = 0.0
     if ck is not None:
-        guard.load_state(ck.meta["guard"])
-        wall0 = float(ck.meta.get("wall_s", 0.0))
+        try:
+            guard.load_state(ck.meta["guard"])
+            wall0 = float(ck.meta.get("wall_s", 0.0))
+        except (KeyError, TypeError, ValueError, IndexError) as e:
+            csv_sink.close()
+            raise _foreign(ck, f"its {_what_broke(e, 'guard state')} does not fit") from None
+    # frames 0..written["frame"] have their image, particle file and CSV row
+    written = {"frame": ck.frame if ck is not None else None}
 
     def emit(row):
         # the CSV row last: a row in the file means its frame's image (and particle file) exists
@@ -351,17 +509,34 @@ def cmd_run(args) -> int:
         if exporter is not None:
             exporter.write(sim.frame, parts)
         csv_sink.write(row)
+        written["frame"] = sim.frame
 
     def keep_state():
         """Snapshot the frame just written; checkpoint it when due."""
         if snap is None:
             return
         with _DeferInterrupts():
-            snap.take(guard=guard.state(), render_vmax=renderer.vmax, wall_s=row["wall_s"])
+            snap.take(guard=guard.state(), render_vmax=renderer.vmax, wall_s=row["wall_s"],
+                      package_version=__version__)
         if ckpts.due(sim.frame, last=sim.frame >= scene.time.frames):
             ckpts.save(sim, snap)
 
+    def save_last_good(failed: str = None):
+        """After a failed write: checkpoint the last complete frame if no checkpoint has it yet
+        (it may not fit either); the newest complete checkpoint's path, or None."""
+        found = ckpt_mod.list_checkpoints(out)
+        if snap is not None and snap.frame is not None and (not found or found[-1][0] < snap.frame) \
+                and failed != ckpt_mod.path_for(out, snap.frame):
+            try:
+                with _DeferInterrupts():
+                    ckpts.save(sim, snap)
+            except OutputError:
+                pass
+            found = ckpt_mod.list_checkpoints(out)
+        return found[-1][1] if found else None
+
     status = 0
+    out_error = None
     t0 = time.perf_counter()
     tty = sys.stdout.isatty()
     old_term = None
@@ -381,7 +556,12 @@ def cmd_run(args) -> int:
         t_first = time.perf_counter()
         while failure is None and sim.frame < scene.time.frames:
             if gui is not None:
-                if not gui.poll():
+                try:
+                    alive = gui.poll()          # opens the window on the first call
+                except RuntimeError as e:
+                    raise UsageError(f"--gui: {' '.join(str(e).split())[:300]}; allowed: a desktop "
+                                     f"session, or leave --gui out") from None
+                if not alive:
                     break
                 if gui.sim is not sim:     # 't' swapped in a solver with another scheme
                     sim = gui.sim
@@ -408,30 +588,53 @@ def cmd_run(args) -> int:
             if tty and not args.quiet:
                 print()
             msg = failure.message(scene.source)
-            if snap is not None and snap.frame is not None:
-                path = ckpts.save(sim, snap)
-                msg += (f"; frames 0-{snap.frame} and their diagnostics are kept, the last good state "
-                        f"(frame {snap.frame}) is in {path}")
-                report = dict(failure.as_dict(), message=msg, checkpoint=path)
-                ckpt_mod.write_atomic(os.path.join(out, "failure.json"),
-                                      lambda f: f.write((json.dumps(report, indent=1) + "\n").encode()))
-            print(msg, file=sys.stderr)
             status = EXIT_BLOWUP
+            if snap is not None and snap.frame is not None:
+                try:
+                    path = ckpts.save(sim, snap)
+                    msg += (f"; frames 0-{snap.frame} and their diagnostics are kept, the last good state "
+                            f"(frame {snap.frame}) is in {path}")
+                    report = dict(failure.as_dict(), message=msg, checkpoint=path)
+                    ckpt_mod.write_atomic(os.path.join(out, "failure.json"),
+                                          lambda f: f.write((json.dumps(report, indent=1) + "\n").encode()))
+                except OutputError as e:
+                    out_error = e       # the guard's line first, then what could not be written
+            print(msg, file=sys.stderr)
     except KeyboardInterrupt:
         msg = "\ninterrupted: frames and diagnostics written so far are kept"
         if snap is not None and snap.frame is not None:
-            with _DeferInterrupts():
-                path = ckpts.save(sim, snap)
-            msg += f"; the state of frame {snap.frame} is in {path}; continue with: taichi-apic run --resume {out}"
+            try:
+                with _DeferInterrupts():
+                    path = ckpts.save(sim, snap)
+                msg += (f"; the state of frame {snap.frame} is in {path}; continue with: "
+                        f"taichi-apic run --resume {out}")
+            except OutputError as e:
+                path = ckpt_mod.latest(out)
+                msg += (f"; the state of frame {snap.frame} could not be saved ({e})"
+                        + (f"; continue from {path} with: taichi-apic run --resume {out}" if path else ""))
         print(msg, file=sys.stderr)
         status = 130
+    except OutputError as e:
+        out_error = e
     finally:
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
         if tty and not args.quiet:
             print()
         csv_sink.close()
-        video = writer.close()
+        video = None
+        if out_error is not None:
+            writer.discard()            # no video from a run that could not write
+        else:
+            try:
+                video = writer.close()
+            except OutputError as e:
+                out_error = e
+    if out_error is not None:
+        # frames, CSV rows and checkpoints written before are complete (atomic writes)
+        path = save_last_good(out_error.path)
+        print(_output_failure(out_error, out, written["frame"], path), file=sys.stderr)
+        return EXIT_OUTPUT
     wall = time.perf_counter() - t0
     if not args.quiet:
         print(f"wrote {writer.frame_count} frames to {os.path.join(out, 'frames')}"
@@ -441,6 +644,8 @@ def cmd_run(args) -> int:
 
 
 def main(argv=None) -> int:
+    from taichi_apic.atomic import OutputError
+    from taichi_apic.memory import MemoryRefused
     from taichi_apic.scene.loader import SceneError
     args = build_parser(sys.argv[1:] if argv is None else argv).parse_args(argv)
     try:
@@ -449,9 +654,12 @@ def main(argv=None) -> int:
         if args.command == "run":
             return cmd_run(args)
         return args.handler(args)
-    except (SceneError, UsageError) as e:
+    except (SceneError, UsageError, MemoryRefused) as e:
         print(str(e), file=sys.stderr)
         return EXIT_BAD_INPUT
+    except OutputError as e:        # a failed write the run did not report itself
+        print(f"{e}; {_fix_hint(e)} and run again", file=sys.stderr)
+        return EXIT_OUTPUT
 
 
 if __name__ == "__main__":

@@ -128,7 +128,8 @@ def test_bad_resumes_get_one_line_and_exit_2(tmp_path, capsys, reference):
          f"--resume: {tmp_path / 'missing'} is not a folder; allowed: the output folder of an earlier run"),
         (["run", "--resume", reference, "--transfer", "pic"],
          "--resume: --transfer cannot change a resumed run (it continues with the settings stored in its "
-         "checkpoint); allowed: --frames, --threads, --quiet, --checkpoint-every, --keep-checkpoints"),
+         "checkpoint); allowed: --frames, --threads, --quiet, --checkpoint-every, --keep-checkpoints, "
+         "--max-memory"),
         (["run", "--resume", reference, "--frames", "3"],
          "--frames: 3 is below the checkpoint's frame 10; allowed: --frames >= 10 with --resume"),
         (["run"], "run: no scene file given; allowed: taichi-apic run SCENE.toml [options], "
