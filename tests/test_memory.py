@@ -256,3 +256,17 @@ def test_1024_cubed_scene_is_refused_fast_under_ulimit(command, tmp_path):
         assert p.returncode == 0, p.stderr
         mem = [ln for ln in p.stdout.splitlines() if ln.startswith("memory")]
         assert len(mem) == 1 and "at peak" in mem[0] and ("ulimit -v" in mem[0] or "MemAvailable" in mem[0])
+
+
+def test_check_prints_the_estimate_of_a_big_scene_without_seeding_it(tmp_path, capsys):
+    """116 million particles allowed by --max-memory: check names them from the shapes,
+    seeds nothing (the seeding alone would take 16 GiB) and returns at once."""
+    from taichi_apic.cli import main
+    (tmp_path / "big.toml").write_text(BIG_3D)
+    t0 = time.perf_counter()
+    assert main(["check", str(tmp_path / "big.toml"), "--grid", "256", "--max-memory", "100T"]) == 0
+    assert time.perf_counter() - t0 < 5
+    text = capsys.readouterr().out
+    assert "(about 1.16e+08 particles, estimated from the shapes (not seeded))" in text
+    mem = [ln for ln in text.splitlines() if ln.startswith("memory")][0]
+    assert "100 TiB (--max-memory) available" in mem and "x 388 B" in mem
