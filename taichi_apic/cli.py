@@ -421,7 +421,8 @@ def cmd_run(args) -> int:
     from taichi_apic.sinks import DiagnosticsCSV, FrameRenderer, ParticleExporter
 
     t_setup = time.perf_counter()
-    key = _compile_key(scene, threads)
+    from taichi_apic.solvers.binning import cpu_threads
+    key = _compile_key(scene, cpu_threads() if runtime.is_cpu() else 0)   # threads in effect
     if not args.quiet:
         if runtime.kernels_cached(key):
             print("kernels: loading from Taichi's cache (this configuration ran before)", flush=True)
