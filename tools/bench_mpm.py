@@ -237,21 +237,22 @@ def spawn(kind, dim, n, n_grid, a, p2g="default", dump=None, checkpoints=None):
            "--substeps", str(a.substeps), "--p2g", p2g]
     if dump:
         cmd += ["--dump", dump, "--checkpoints", checkpoints]
+    return tagged_json(cmd, "RESULT ", f"{kind} {dim}D n={n}")
+
+
+def tagged_json(cmd, tag, what):
+    """Run ``cmd`` and return the JSON on its stdout line that starts with ``tag``."""
     out = subprocess.run(cmd, capture_output=True, text=True)
     for line in out.stdout.splitlines():
-        if line.startswith("RESULT "):
-            return json.loads(line[7:])
-    raise RuntimeError(f"{kind} {dim}D n={n} failed:\n{out.stdout[-2000:]}\n{out.stderr[-4000:]}")
+        if line.startswith(tag):
+            return json.loads(line[len(tag):])
+    raise RuntimeError(f"{what} failed:\n{out.stdout[-2000:]}\n{out.stderr[-4000:]}")
 
 
 def measure_floor(arch):
     cmd = [sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)), "probe_floor.py"),
            "--arch", arch, "--json"]
-    out = subprocess.run(cmd, capture_output=True, text=True)
-    for line in out.stdout.splitlines():
-        if line.startswith("FLOOR "):
-            return json.loads(line[6:])
-    raise RuntimeError(f"probe_floor.py failed:\n{out.stdout[-2000:]}\n{out.stderr[-4000:]}")
+    return tagged_json(cmd, "FLOOR ", "probe_floor.py")
 
 
 def parse_sizes(text):

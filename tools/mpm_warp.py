@@ -27,6 +27,12 @@ BOUND = 3
 
 
 # ----------------------------------------------------------------------- 2D
+@wp.func
+def _weights(t: float):
+    """Quadratic B-spline weights of the three nodes along one axis, t = X - base in [0.5, 1.5)."""
+    return wp.vec3(0.5 * (1.5 - t) * (1.5 - t), 0.75 - (t - 1.0) * (t - 1.0), 0.5 * (t - 0.5) * (t - 0.5))
+
+
 @wp.kernel
 def _p2g_2d(x: wp.array(dtype=wp.vec2), v: wp.array(dtype=wp.vec2), C: wp.array(dtype=wp.mat22),
             J: wp.array(dtype=float), grid_v: wp.array2d(dtype=wp.vec2), grid_m: wp.array2d(dtype=float),
@@ -37,14 +43,8 @@ def _p2g_2d(x: wp.array(dtype=wp.vec2), v: wp.array(dtype=wp.vec2), C: wp.array(
     bj = int(X[1] - 0.5)
     f = X - wp.vec2(float(bi), float(bj))
     # quadratic B-spline weights at distances f, f-1, f-2 (rows: node 0, 1, 2; columns: axis)
-    a = wp.vec2(1.5) - f
-    b = f - wp.vec2(1.0)
-    c = f - wp.vec2(0.5)
-    w0 = 0.5 * wp.cw_mul(a, a)
-    w1 = wp.vec2(0.75) - wp.cw_mul(b, b)
-    w2 = 0.5 * wp.cw_mul(c, c)
-    wx = wp.vec3(w0[0], w1[0], w2[0])
-    wy = wp.vec3(w0[1], w1[1], w2[1])
+    wx = _weights(f[0])
+    wy = _weights(f[1])
     s = stress_k * (J[p] - 1.0)
     affine = wp.mat22(s, 0.0, 0.0, s) + p_mass * C[p]
     mv = p_mass * v[p]
@@ -85,14 +85,8 @@ def _g2p_2d(x: wp.array(dtype=wp.vec2), v: wp.array(dtype=wp.vec2), C: wp.array(
     bi = int(X[0] - 0.5)
     bj = int(X[1] - 0.5)
     f = X - wp.vec2(float(bi), float(bj))
-    a = wp.vec2(1.5) - f
-    b = f - wp.vec2(1.0)
-    c = f - wp.vec2(0.5)
-    w0 = 0.5 * wp.cw_mul(a, a)
-    w1 = wp.vec2(0.75) - wp.cw_mul(b, b)
-    w2 = 0.5 * wp.cw_mul(c, c)
-    wx = wp.vec3(w0[0], w1[0], w2[0])
-    wy = wp.vec3(w0[1], w1[1], w2[1])
+    wx = _weights(f[0])
+    wy = _weights(f[1])
     nv = wp.vec2(0.0)
     nC = wp.mat22(0.0)
     k = 4.0 * inv_dx * inv_dx
@@ -120,15 +114,9 @@ def _p2g_3d(x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), C: wp.array(
     bj = int(X[1] - 0.5)
     bk = int(X[2] - 0.5)
     f = X - wp.vec3(float(bi), float(bj), float(bk))
-    a = wp.vec3(1.5) - f
-    b = f - wp.vec3(1.0)
-    c = f - wp.vec3(0.5)
-    w0 = 0.5 * wp.cw_mul(a, a)
-    w1 = wp.vec3(0.75) - wp.cw_mul(b, b)
-    w2 = 0.5 * wp.cw_mul(c, c)
-    wx = wp.vec3(w0[0], w1[0], w2[0])
-    wy = wp.vec3(w0[1], w1[1], w2[1])
-    wz = wp.vec3(w0[2], w1[2], w2[2])
+    wx = _weights(f[0])
+    wy = _weights(f[1])
+    wz = _weights(f[2])
     s = stress_k * (J[p] - 1.0)
     affine = wp.mat33(s, 0.0, 0.0, 0.0, s, 0.0, 0.0, 0.0, s) + p_mass * C[p]
     mv = p_mass * v[p]
@@ -170,15 +158,9 @@ def _g2p_3d(x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), C: wp.array(
     bj = int(X[1] - 0.5)
     bk = int(X[2] - 0.5)
     f = X - wp.vec3(float(bi), float(bj), float(bk))
-    a = wp.vec3(1.5) - f
-    b = f - wp.vec3(1.0)
-    c = f - wp.vec3(0.5)
-    w0 = 0.5 * wp.cw_mul(a, a)
-    w1 = wp.vec3(0.75) - wp.cw_mul(b, b)
-    w2 = 0.5 * wp.cw_mul(c, c)
-    wx = wp.vec3(w0[0], w1[0], w2[0])
-    wy = wp.vec3(w0[1], w1[1], w2[1])
-    wz = wp.vec3(w0[2], w1[2], w2[2])
+    wx = _weights(f[0])
+    wy = _weights(f[1])
+    wz = _weights(f[2])
     nv = wp.vec3(0.0)
     nC = wp.mat33(0.0)
     kk = 4.0 * inv_dx * inv_dx
