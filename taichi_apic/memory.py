@@ -98,14 +98,22 @@ class Limit:
         return f"{format_bytes(self.bytes)} ({self.source})"
 
 
-def _meminfo_available() -> Optional[int]:
+def _proc_kib(path: str, key: str) -> Optional[int]:
+    """Bytes of a ``key: N kB`` line of a /proc file, None where it cannot be read."""
     try:
-        with open("/proc/meminfo") as f:
+        with open(path) as f:
             for line in f:
-                if line.startswith("MemAvailable:"):
+                if line.startswith(key + ":"):
                     return int(line.split()[1]) * KiB
     except (OSError, ValueError, IndexError):
         pass
+    return None
+
+
+def _meminfo_available() -> Optional[int]:
+    avail = _proc_kib("/proc/meminfo", "MemAvailable")
+    if avail is not None:
+        return avail
     try:
         return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
     except (ValueError, OSError, AttributeError):
@@ -114,14 +122,7 @@ def _meminfo_available() -> Optional[int]:
 
 def _mapped_now() -> int:
     """Address space this process maps now (VmSize), 0 where it cannot be read."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmSize:"):
-                    return int(line.split()[1]) * KiB
-    except (OSError, ValueError, IndexError):
-        pass
-    return 0
+    return _proc_kib("/proc/self/status", "VmSize") or 0
 
 
 def _taichi_started() -> bool:
