@@ -51,7 +51,6 @@ RUNTIME_BYTES = {2: 256 * MiB, 3: 384 * MiB}
 TAICHI_VIRTUAL_BYTES = 1800 * MiB
 INDEX_MAX = 2 ** 31 - 1          # Taichi fields are indexed with 32-bit integers
 SHADOW_RES = 128                 # render/raster.py: floor shadow map cells (3D)
-_MARGIN = 2                      # solvers/binning.py: rows a particle may drift before a re-sort
 
 
 class MemoryRefused(Exception):
@@ -264,11 +263,10 @@ def _binned(scene, order: int, cpu: bool) -> bool:
     slabs of the minimum width along axis 0 (solvers/binning.py)."""
     if not cpu:
         return False
-    support = order + 1
-    # rows reached about a particle's row: (0, support - 1) on nodes, (-1, support - 1) on faces
-    reach = support - 1 if scene.solver == "mpm" else support
-    wmin = reach + 2 * _MARGIN + 1
-    return scene.domain.cells[0] + 1 >= 2 * wmin
+    from taichi_apic.solvers.binning import slab_min_width
+    # axis-0 sample offsets: the collocated nodes, or the MAC faces (0.5: the other components)
+    offsets = (0.0,) if scene.solver == "mpm" else (0.0, 0.5)
+    return scene.domain.cells[0] + 1 >= 2 * slab_min_width(offsets, order + 1)
 
 
 def _pressure_cells(cells) -> Tuple[int, int]:

@@ -33,6 +33,30 @@ import numpy as np
 import taichi as ti
 
 TASK = 512
+MARGIN = 2      # rows a particle may drift from the row it was sorted into before a re-sort
+
+
+def row_reach(axis0_offsets, support: int):
+    """(lo, hi): the axis-0 rows, relative to the row r a particle is sorted by (its
+    stencil's first node at offset 0), that channel groups sampled at ``axis0_offsets``
+    (cells, along axis 0) write with a stencil of ``support`` nodes.
+
+    A group at offset o has its first node at floor(X - shift - o) = r + floor(f - o),
+    f in [0, 1): r - o for an integral o, else r + floor(-o) or r + ceil(-o); the stencil
+    then covers ``support`` rows.  Collocated: (0, support - 1); MAC (faces at o = 0 and
+    0.5): (-1, support - 1)."""
+    lo = min(math.floor(-float(o)) for o in axis0_offsets)
+    hi = max(math.ceil(-float(o)) for o in axis0_offsets)
+    return lo, hi + support - 1
+
+
+def slab_min_width(axis0_offsets, support: int, margin: int = MARGIN) -> int:
+    """Rows an interior slab needs so that its two neighbours (same colour) never write one
+    row: a particle sorted into row r writes rows [r + lo - margin, r + hi + margin] (it may
+    drift ``margin`` rows before the re-sort), so hi - lo + 2 margin separate the slabs on
+    either side; one row more is kept spare.  Collocated: 2 margin + support."""
+    lo, hi = row_reach(axis0_offsets, support)
+    return hi - lo + 2 * margin + 1
 
 
 def clone_field(f):
@@ -57,7 +81,7 @@ class SlabBinning:
     (one particle's scatter, with plain adds).  ``count``: a Taichi scalar holding the
     live particle count (live particles first), or None when all ``n`` are live."""
 
-    def __init__(self, solver, margin: int = 2, count=None):
+    def __init__(self, solver, margin: int = MARGIN, count=None):
         s = self.s = solver
         self.dim = s.dim
         self.margin = margin
@@ -92,37 +116,21 @@ class SlabBinning:
 
     @staticmethod
     def row_reach(solver):
-        """(lo, hi): the axis-0 rows, relative to the row r a particle is sorted by (its
-        stencil's first node at offset 0), that any channel group's stencil writes.
+        """``row_reach`` of the solver's channel groups and stencil."""
+        return row_reach([g.offset[0] for g in solver.layout.groups], solver.stencil.support)
 
-        A group sampled at offset o (cells) along axis 0 has its first node at
-        floor(X - shift - o) = r + floor(f - o), f in [0, 1): r - o for an integral o, else
-        r + floor(-o) or r + ceil(-o); the stencil then covers ``support`` rows.  Collocated:
-        (0, support - 1); MAC (faces at o = 0 and 0.5): (-1, support - 1)."""
-        lo = hi = None
-        for g in solver.layout.groups:
-            o = float(g.offset[0])
-            a, b = math.floor(-o), math.ceil(-o)
-            lo = a if lo is None else min(lo, a)
-            hi = b if hi is None else max(hi, b)
-        return lo, hi + solver.stencil.support - 1
+    @staticmethod
+    def min_width(solver, margin):
+        """``slab_min_width`` of the solver's channel groups and stencil."""
+        return slab_min_width([g.offset[0] for g in solver.layout.groups], solver.stencil.support, margin)
 
     @classmethod
-    def min_width(cls, solver, margin):
-        """Rows an interior slab needs so that its two neighbours (same colour) never write one
-        row: a particle sorted into row r writes rows [r + lo - margin, r + hi + margin] (it
-        may drift ``margin`` rows before the re-sort), so hi - lo + 2 margin separate the
-        slabs on either side; one row more is kept spare.  Collocated: 2 margin + support."""
-        lo, hi = cls.row_reach(solver)
-        return hi - lo + 2 * margin + 1
-
-    @classmethod
-    def slab_threads(cls, solver, margin: int = 2) -> int:
+    def slab_threads(cls, solver, margin: int = MARGIN) -> int:
         """Parallel slab tasks: the CPU threads, or fewer on a grid too short for 2 T slabs."""
         return min(cpu_threads(), cls.key_shape(solver)[0] // (2 * cls.min_width(solver, margin)))
 
     @classmethod
-    def fits(cls, solver, margin: int = 2) -> bool:
+    def fits(cls, solver, margin: int = MARGIN) -> bool:
         return cls.slab_threads(solver, margin) >= 1
 
     @ti.func
@@ -227,6 +235,12 @@ class SlabBinning:
         base, _ = self.s.stencil.base_fx(x * self.s.real(self.s.inv_dx))
         if ti.abs(base[0] - self.row0[p]) > self.margin:
             self.flag[None] = 1
+
+    def state_fields(self) -> dict:
+        """name -> field of the binning state a checkpoint keeps (rows particles were sorted
+        into, slab bounds, the re-sort flag), so a restored run scatters in the same order."""
+        return {"bin_row0": self.row0, "bin_slab_b": self.slab_b, "bin_slab_p": self.slab_p,
+                "bin_flag": self.flag}
 
     def slab_rows(self):
         return self.slab_b.to_numpy()

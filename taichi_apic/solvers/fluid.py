@@ -1276,8 +1276,7 @@ class FluidSolver:
             out[f"grid{i}_v"] = g.v
         out.update(self.extra_state_fields())
         if self.binning is not None:
-            b = self.binning
-            out.update(bin_row0=b.row0, bin_slab_b=b.slab_b, bin_slab_p=b.slab_p, bin_flag=b.flag)
+            out.update(self.binning.state_fields())
         return out
 
     def extra_state_fields(self) -> dict:

@@ -386,8 +386,7 @@ class MPMSolver:
         if self.grid.dv is not None:
             out["grid_dv"] = self.grid.dv
         if self.binning is not None:
-            b = self.binning
-            out.update(bin_row0=b.row0, bin_slab_b=b.slab_b, bin_slab_p=b.slab_p, bin_flag=b.flag)
+            out.update(self.binning.state_fields())
         return out
 
     def copy_state_from(self, other):
