@@ -371,6 +371,12 @@ def _foreign(ck, detail: str) -> "UsageError":
                       f"(taichi-apic run SCENE.toml --out DIR --overwrite)")
 
 
+def _gui_error(e: BaseException) -> "UsageError":
+    """The one line for a window Taichi could not open."""
+    return UsageError(f"--gui: {' '.join(str(e).split())[:300]}; allowed: a desktop session, "
+                      f"or leave --gui out")
+
+
 def _fix_hint(e) -> str:
     import errno
     if getattr(e, "disk_full", False):
@@ -419,10 +425,11 @@ def cmd_run(args) -> int:
     from taichi_apic.render.writer import FrameWriter
     from taichi_apic.simulation import Simulation
     from taichi_apic.sinks import DiagnosticsCSV, FrameRenderer, ParticleExporter
+    from taichi_apic.solvers.binning import cpu_threads
 
     t_setup = time.perf_counter()
-    from taichi_apic.solvers.binning import cpu_threads
-    key = _compile_key(scene, cpu_threads() if runtime.is_cpu() else 0)   # threads in effect
+    threads_now = cpu_threads() if runtime.is_cpu() else 0          # threads in effect
+    key = _compile_key(scene, threads_now)
     if not args.quiet:
         if runtime.kernels_cached(key):
             print("kernels: loading from Taichi's cache (this configuration ran before)", flush=True)
@@ -481,17 +488,15 @@ def cmd_run(args) -> int:
             gui = Playground(sim, renderer)
         except RuntimeError as e:       # Taichi could not open its window
             csv_sink.close()
-            raise UsageError(f"--gui: {' '.join(str(e).split())[:300]}; allowed: a desktop session, "
-                             f"or leave --gui out") from None
+            raise _gui_error(e) from None
         sim = gui.sim
     # the playground swaps simulations ('t', 'r') and its pull adds energy: no checkpoints there
     guard = Guard(sim, energy_jump=0.0 if gui is not None else DEFAULT_ENERGY_JUMP)
     snap = ckpts = None
     if gui is None:
-        from taichi_apic.solvers.binning import cpu_threads
         snap = ckpt_mod.Snapshot(sim)
         ckpts = ckpt_mod.Checkpointer(out, scene, every=args.checkpoint_every, keep=args.keep_checkpoints,
-                                      threads=cpu_threads() if runtime.is_cpu() else 0)
+                                      threads=threads_now)
     wall0 = 0.0
     if ck is not None:
         try:
@@ -560,8 +565,7 @@ def cmd_run(args) -> int:
                 try:
                     alive = gui.poll()          # opens the window on the first call
                 except RuntimeError as e:
-                    raise UsageError(f"--gui: {' '.join(str(e).split())[:300]}; allowed: a desktop "
-                                     f"session, or leave --gui out") from None
+                    raise _gui_error(e) from None
                 if not alive:
                     break
                 if gui.sim is not sim:     # 't' swapped in a solver with another scheme
