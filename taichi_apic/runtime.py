@@ -20,13 +20,17 @@ _ARCHS = {"cpu": "cpu", "gpu": "gpu", "cuda": "cuda", "vulkan": "vulkan", "metal
 _state = {"arch": None}
 
 
-def _lean_source_positions():
-    """Make Taichi's per-node source positions cheap (it formats them for every AST node).
+def _lean_taichi_frontend():
+    """Trim what Taichi 1.7's Python front end redoes for every kernel, cache hit or not
+    (it turns each kernel's Python AST into its IR on every run).  Each replacement is
+    skipped when the Taichi internal it replaces is not there.
 
-    Taichi 1.7 turns each kernel's Python AST into its IR on every run, cache hit or not,
-    and for every node formats a caret-annotated source excerpt through ``textwrap``, to
-    have it ready should that node raise: half of a warm 3D start.  The same text without
-    the line wrapping costs a fraction; error messages keep file, line, code and carets.
+    1. Source positions: for every AST node Taichi formats a caret-annotated source excerpt
+       through ``textwrap``, to have it ready should that node raise: half of a warm 3D
+       start.  The same text without the line wrapping costs a fraction; error messages
+       keep file, line, code and carets.
+    2. A ti.func's source is read and re-flowed at every call site: once per function now.
+    3. The class-body test of each decorator: the frame's source line, not inspect.
     """
     try:
         from taichi.lang.ast import ast_transformer_utils as atu
@@ -90,7 +94,7 @@ class _MemoTextwrap:
 
 
 # applied at import, before any module of this package decorates its kernels
-_lean_source_positions()
+_lean_taichi_frontend()
 
 
 def real(precision: str):
