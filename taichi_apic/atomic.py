@@ -91,7 +91,7 @@ def atomic_target(path, suffix: str = ".tmp"):
 def write_atomic(path: str, write) -> str:
     """Call ``write(fileobj)`` on a temporary binary file next to ``path``, fsync it, rename
     it onto ``path`` and fsync the folder.  OutputError (naming ``path``) if that fails."""
-    with reporting(path), atomic_target(path) as tmp:
+    with atomic_target(path) as tmp:
         with open(tmp, "wb") as f:
             write(f)
             f.flush()

@@ -153,7 +153,7 @@ class ParticleExporter:
         """``particles/NNNNN.ply|vtu``, written under a hidden temporary name and renamed."""
         from taichi_apic.export import write_particles
         path = os.path.join(self.dir, f"{frame:05d}.{self.fmt}")
-        with atomic.reporting(path), atomic.atomic_target(path, suffix=f".tmp.{self.fmt}") as tmp:
+        with atomic.atomic_target(path, suffix=f".tmp.{self.fmt}") as tmp:
             write_particles(tmp, parts["x"], parts["v"], parts["material"])
 
 

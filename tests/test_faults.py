@@ -85,7 +85,8 @@ def fail_writes(monkeypatch, suffix, code=errno.ENOSPC):
     @contextlib.contextmanager
     def failing(path, *a, **k):
         if os.fspath(path).endswith(suffix):
-            raise OSError(code, os.strerror(code), os.fspath(path))
+            with atomic.reporting(path):        # where the real helper fails: inside its reporting
+                raise OSError(code, os.strerror(code), os.fspath(path))
         with real(path, *a, **k) as tmp:
             yield tmp
     monkeypatch.setattr(atomic, "atomic_target", failing)

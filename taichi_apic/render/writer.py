@@ -42,7 +42,7 @@ def write_png_atomic(path, image: np.ndarray) -> Path:
     # encoded in memory, written with a plain write: a full disk fails that write alone (an
     # imageio plugin left open on a failed file reports it again, as a traceback, when collected)
     data = iio.imwrite("<bytes>", img, extension=".png")
-    with atomic.reporting(path), atomic.atomic_target(path, ".png.tmp") as tmp:
+    with atomic.atomic_target(path, ".png.tmp") as tmp:
         with open(tmp, "wb") as f:
             f.write(data)
     return path
@@ -161,7 +161,7 @@ class FrameWriter:
         paths = [self._frames[k] for k in sorted(self._frames)]
         target = self.out_dir / f"{self.name}.{self.video}"
         try:
-            with atomic.reporting(target), atomic.atomic_target(target, f".tmp.{self.video}") as tmp:
+            with atomic.atomic_target(target, f".tmp.{self.video}") as tmp:
                 if self.video == "mp4":
                     self._write_mp4(Path(tmp), paths)
                 else:
