@@ -1,7 +1,8 @@
 """Typed scene description: frozen dataclasses in SI units, no Taichi.
 
 A scene file (TOML) maps one-to-one onto these classes; ``loader.load_scene``
-reads, checks and builds them.  Shape (``Body``), material (``Material``) and
+reads, checks and builds them.  The defaults here are the scene file's defaults too:
+``keys.py`` reads them from these classes for the loader, the writer and the docs.  Shape (``Body``), material (``Material``) and
 look (``RenderSettings``) are kept apart.  Every vector has exactly ``dim``
 components once loaded.
 """
@@ -17,6 +18,7 @@ TRANSFERS = ("pic", "flip", "apic", "rpic")
 MATERIAL_MODELS = ("water", "elastic", "snow")
 BOUNDARIES = ("sticky", "slip", "separate")
 SHAPES = ("box", "sphere")
+SAMPLINGS = ("jitter", "regular")
 COLLIDER_TYPES = ("plane", "box", "sphere")
 VELOCITY_FIELDS = ("none", "taylor_green")
 PRESSURE_SOLVERS = ("jacobi", "cg", "mgpcg")
@@ -158,7 +160,7 @@ class Collider:
 
 @dataclass(frozen=True)
 class Emitter(Placed):
-    """A source region that injects particles (fluid solver only).
+    """A source region that injects particles (both solvers; MPM particles start with F = I, J = 1).
 
     box: ``min``/``max``; sphere (a disk in 2D): ``center``/``radius``.  New
     particles sit on the region's jittered sub-lattice (``ppc`` points per cell,
@@ -183,7 +185,7 @@ class Emitter(Placed):
 
 @dataclass(frozen=True)
 class Sink:
-    """A region where particles are deleted (fluid solver only): box or sphere."""
+    """A region where particles are deleted (both solvers): box or sphere."""
     shape: str
     min: Optional[Vec] = None
     max: Optional[Vec] = None
