@@ -31,6 +31,7 @@ EXIT_OUTPUT = 4
 EXTRA_COMMANDS = [
     ("compare", "taichi_apic.compare", "run variants of one scene side by side (solvers, transfers)"),
     ("study", "taichi_apic.study", "sweeps: accuracy against cost, stability of hard cases"),
+    ("schema", "taichi_apic.scene.keys", "print the scene-file reference (--markdown) or its JSON Schema (--json)"),
 ]
 
 
