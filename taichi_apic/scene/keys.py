@@ -21,6 +21,7 @@ import json
 import math
 import numbers
 import re
+import sys
 from dataclasses import dataclass
 from typing import Any, Dict, Iterator, Optional, Tuple
 
@@ -547,7 +548,7 @@ live particles.""")
 TOP = Table(
     "", "", S.Scene,
     keys=(
-        Key("name", "string", "names the run and its output files", default=DEPENDS,
+        Key("name", "string", "names the run and its output files; it may not start with `.`", default=DEPENDS,
             default_doc="the file name without extension (characters other than letters, digits, `_`, `-`, `.` "
                         "become `_`)",
             allowed="letters, digits, '_', '-', '.' (a file-name-safe string)",
@@ -649,8 +650,9 @@ General rules:
   gamma conversion) or a list `[r, g, b]` with each component in [0, 1].
 - TOML puts one `key = value` per line. `;` does not separate statements.
 
-In the tables below, *allowed* is what the loader's message says is allowed, and a
-default in backticks is what a missing key means."""
+In the tables below, a default in backticks is what a missing key means, and *allowed*
+is what one key may hold by itself; the checks that involve several keys follow each
+table."""
 
 
 _POSTAMBLE = """\
@@ -961,8 +963,6 @@ def _md_default(k: Key) -> str:
 
 
 def _md_allowed(k: Key) -> str:
-    if k.type == "string" and k.name == "name":
-        return "letters, digits, `_`, `-`, `.`; not starting with `.`"
     if k.allowed:
         return k.allowed
     if k.type == "choice":
@@ -1103,7 +1103,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    import sys
     text = scene_format_markdown() if args.markdown else json.dumps(scene_json_schema(), indent=2,
                                                                      ensure_ascii=False) + "\n"
     # bytes, where stdout has them: the output must equal the committed file whatever the
