@@ -11,7 +11,7 @@ Layout (``DIR`` is the run's output folder)::
 Each file is a NumPy ``.npz`` (uncompressed) holding
 
 * ``state/<name>``: every field of ``state_fields(solver)``, bit for bit, in storage
-  order: particles (x, v, C, m, mat, F, J, Jp as the scene has them; with emitters or
+  order: particles (x, v, C, m, material, F, J, Jp as the scene has them; with emitters or
   sinks the whole allocated fields plus ``n_active``, the emitted / removed tallies, the
   emitted energy and rate emitters' carried fraction), the max speed
   the next dt comes from, the grid velocity, and for the binned CPU P2G the rows the
@@ -27,13 +27,16 @@ Each file is a NumPy ``.npz`` (uncompressed) holding
 A file is written under a temporary name in the same folder, flushed, fsync'ed and
 then renamed into place, so ``checkpoints/`` only ever holds complete checkpoints.
 
-Which fields: a solver's ``checkpoint_fields()`` (name -> field; the MPM and the
-fluid solver have it) or, failing that, its ``particle_fields()`` plus ``vmax2`` and the grid groups'
-velocity fields, with the attribute names x, v, C, m, mat, F, J, Jp where they match.
+Which fields: the solver contract's ``state_fields()`` (``solvers/base.py``), by
+reflection: the ``ParticleState``'s fields under their names (x, v, C, m, material, F, J,
+Jp, grad_v, n_active as the scene has them), the sources' counters, the solver's own
+fields and the binning state.  No list of names is kept per solver.
 """
 import json
 import os
 import re
+import signal
+import threading
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Tuple
 
@@ -43,10 +46,9 @@ import taichi as ti
 from taichi_apic.atomic import write_atomic
 from taichi_apic.solvers.binning import clone_field
 
-FORMAT = 1
+FORMAT = 2          # 2: particle fields named by ParticleState (material, not mat)
 CKPT_DIR = "checkpoints"
 _NAME = re.compile(r"frame_(\d{5,})\.npz")
-_PARTICLE_NAMES = ("x", "v", "C", "m", "mat", "F", "J", "Jp")
 
 
 class CheckpointError(Exception):
@@ -55,27 +57,9 @@ class CheckpointError(Exception):
 
 # --------------------------------------------------------------------------- fields
 def state_fields(solver) -> Dict[str, object]:
-    """name -> Taichi field: all the device state a run carries from frame to frame."""
-    if hasattr(solver, "checkpoint_fields"):
-        return dict(solver.checkpoint_fields())
-    out = {}
-    fields = list(solver.particle_fields()) if hasattr(solver, "particle_fields") else []
-    for name in _PARTICLE_NAMES:
-        f = getattr(solver, name, None)
-        if f is not None:
-            out[name] = f
-    for i, f in enumerate(fields):
-        if not any(f is g for g in out.values()):
-            out[f"particle_{i}"] = f
-    if getattr(solver, "vmax2", None) is not None:
-        out["vmax2"] = solver.vmax2
-    layout = getattr(solver, "layout", None)
-    for i, g in enumerate(getattr(layout, "groups", [])):
-        out[f"grid{i}_v"] = g.v
-    # emitters / sinks: the live count, the tallies, rate emitters' carried fraction
-    if hasattr(solver, "extra_state_fields"):
-        out.update(solver.extra_state_fields())
-    return out
+    """name -> Taichi field: all the device state a run carries from frame to frame
+    (the solver contract's ``state_fields``: particles, sources, the solver's own)."""
+    return dict(solver.state_fields())
 
 
 @ti.data_oriented
@@ -210,7 +194,7 @@ def restore(sim, ckpt: Checkpoint) -> List[str]:
         for k, f in fields.items():
             if k.startswith("bin_"):
                 f.from_numpy(ckpt.arrays[k])
-    elif getattr(sim.solver, "binning", None) is not None:
+    elif sim.solver.binning is not None:
         sim.solver.binning.sort()
         notes.append("the CPU thread count differs from the interrupted run's: particles were "
                      "re-sorted, so the continuation is not bit-identical")
@@ -218,13 +202,50 @@ def restore(sim, ckpt: Checkpoint) -> List[str]:
     return notes
 
 
+# --------------------------------------------------------------------------- the run's observer
+class DeferInterrupts:
+    """SIGINT / SIGTERM wait until the block ends, so a snapshot is never half taken."""
+
+    def __enter__(self):
+        self.pending = None
+        self.old = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.old[sig] = signal.signal(sig, self._hold)
+        return self
+
+    def _hold(self, signum, frame):
+        self.pending = signum
+
+    def __exit__(self, exc_type, exc, tb):
+        for sig, h in self.old.items():
+            signal.signal(sig, h)
+        if self.pending is not None and exc_type is None:
+            raise KeyboardInterrupt
+        return False
+
+
+class Keeper:
+    """The observer (``Simulation.run``) that snapshots every frame written and checkpoints it
+    when due (every N frames and the last).  ``extra(row)``: what else the checkpoint's meta
+    keeps (the guard's state, the renderer's colour scale, the wall clock)."""
+
+    def __init__(self, snap: "Snapshot", ckpts: "Checkpointer", last_frame: int, extra):
+        self.snap, self.ckpts, self.last_frame, self.extra = snap, ckpts, int(last_frame), extra
+
+    def frame(self, sim, row):
+        with DeferInterrupts():
+            self.snap.take(**self.extra(row))
+        if self.ckpts.due(sim.frame, last=sim.frame >= self.last_frame):
+            self.ckpts.save(sim, self.snap)
+
+
 # --------------------------------------------------------------------------- writer
-def rng_state(solver) -> dict:
-    st = {"taichi_random_seed": 0, "draws_after_setup": 0,
-          "seeding": "numpy default_rng(body.seed + 7919 * body_index), once at set-up"}
-    if hasattr(solver, "rng_state"):
-        st["solver"] = solver.rng_state()
-    return st
+def rng_state() -> dict:
+    """No random state evolves: particles are seeded once, emitters jitter by a hash of the
+    (checkpointed) emission tally."""
+    return {"taichi_random_seed": 0, "draws_after_setup": 0,
+            "seeding": "numpy default_rng(body.seed + 7919 * body_index), once at set-up"}
 
 
 class Checkpointer:
@@ -247,9 +268,9 @@ class Checkpointer:
         s = sim.solver
         meta = {"format": FORMAT, "clock": snap.clock, "scene_source": self.scene.source,
                 "scene_name": self.scene.name, "arch": self.scene.output.arch, "precision": sim.precision,
-                "threads": self.threads, "p2g_mode": getattr(s, "p2g_mode", "atomic"),
-                "n_particles": int(s.n), "rng": rng_state(s), **snap.extra}
-        if hasattr(s, "n_active") and s.n_active is not None:
+                "threads": self.threads, "p2g_mode": s.p2g_mode,
+                "n_particles": int(s.n), "rng": rng_state(), **snap.extra}
+        if s.state.dynamic:
             # the snapshot's live count (the solver's may have moved on since)
             meta["n_active"] = int(snap.copies["n_active"][None])
         return meta

@@ -151,7 +151,6 @@ def _memory_check(scene, args, cpu=None):
 
 def cmd_check(args) -> int:
     from taichi_apic import effects
-    from taichi_apic.memory import format_bytes
     scene = _load(args)
     plan = effects.plan(scene)
     est, limit = _memory_check(scene, args)
@@ -227,28 +226,6 @@ _RESUME_FIXED = ("scene", "out", "transfer", "flip_alpha", "arch", "precision", 
                  "video", "export")
 
 
-class _DeferInterrupts:
-    """SIGINT / SIGTERM wait until the block ends, so a snapshot is never half taken."""
-
-    def __enter__(self):
-        self.pending = None
-        self.old = {}
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self.old[sig] = signal.signal(sig, self._hold)
-        return self
-
-    def _hold(self, signum, frame):
-        self.pending = signum
-
-    def __exit__(self, exc_type, exc, tb):
-        for sig, h in self.old.items():
-            signal.signal(sig, h)
-        if self.pending is not None and exc_type is None:
-            raise KeyboardInterrupt
-        return False
-
-
 def _clock(seconds: float) -> str:
     """m:ss, or h:mm:ss past an hour."""
     s = int(round(seconds))
@@ -274,6 +251,44 @@ def _compile_key(scene, threads) -> str:
                 st = os.stat(os.path.join(root, f))
                 h.update(f"{root}/{f}:{st.st_size}:{st.st_mtime_ns}".encode())
     return h.hexdigest()
+
+
+class _Progress:
+    """The run's console observer: one progress line per frame (eta from the frames after the
+    first, which compiles), the solver's notices on stderr, and, once the first frame ran,
+    the record that this configuration's kernels are in Taichi's cache."""
+
+    def __init__(self, scene, key, quiet, tty):
+        self.scene, self.key, self.quiet, self.tty = scene, key, quiet, tty
+        self.frame0 = None
+        self.t_first = None
+        self.lines = 0
+
+    def start(self, sim):
+        self.frame0 = sim.frame
+        self.t_first = time.perf_counter()
+
+    def frame(self, sim, row):
+        from taichi_apic import runtime
+        for msg in sim.notices:
+            print(msg, file=sys.stderr)
+        if sim.frame == self.frame0:
+            return None                 # the first row: no frame computed yet
+        if sim.frame == self.frame0 + 1:
+            runtime.record_cached(self.key)      # the kernels of every stage are compiled by now
+            self.t_first = time.perf_counter()
+        if self.quiet:
+            return None
+        frames = self.scene.time.frames
+        left = frames - sim.frame
+        done = sim.frame - self.frame0 - 1           # frames since the first (which compiles)
+        eta = _clock((time.perf_counter() - self.t_first) / done * left) if done > 0 else "--:--"
+        line = (f"frame {sim.frame:4d}/{frames}  t = {sim.t:7.3f} s  dt = {sim.last_dt:.2e} s "
+                f"({sim.last_substeps} substeps)  max|v| = {row['max_speed']:.3g} m/s  wall {row['wall_s']:6.1f} s"
+                f"  eta {eta}")
+        print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", flush=True)
+        self.lines += 1
+        return None
 
 
 def _sigterm_as_interrupt(signum, frame):
@@ -425,7 +440,7 @@ def cmd_run(args) -> int:
     from taichi_apic.guard import DEFAULT_ENERGY_JUMP, Guard
     from taichi_apic.render.writer import FrameWriter
     from taichi_apic.simulation import Simulation
-    from taichi_apic.sinks import DiagnosticsCSV, FrameRenderer, ParticleExporter
+    from taichi_apic.outputs import DiagnosticsCSV, FrameOutputs, FrameRenderer, ParticleExporter
     from taichi_apic.solvers.binning import cpu_threads
 
     t_setup = time.perf_counter()
@@ -437,7 +452,13 @@ def cmd_run(args) -> int:
         else:
             print(f"kernels: compiling (first run of this configuration: seconds in 2D, 5-15 s in 3D); "
                   f"later runs load them from {runtime.cache_folder()} and start in seconds", flush=True)
-    sim = Simulation(scene)
+    gui = None
+    if args.gui:        # the playground registers its pull stage in the plan the solver is built from
+        from taichi_apic.playground import Playground
+        gui = Playground(scene)
+        sim = gui.sim
+    else:
+        sim = Simulation(scene)
     notes = []
     if ck is not None:
         try:
@@ -482,16 +503,9 @@ def cmd_run(args) -> int:
         print(_output_failure(e, out, ck.frame if ck is not None else None, ckpt_mod.latest(out)),
               file=sys.stderr)
         return EXIT_OUTPUT
-    gui = None
-    if args.gui:
-        from taichi_apic.playground import Playground
-        try:
-            gui = Playground(sim, renderer)
-        except RuntimeError as e:       # Taichi could not open its window
-            csv_sink.close()
-            raise _gui_error(e) from None
-        sim = gui.sim
-    # the playground swaps simulations ('t', 'r') and its pull adds energy: no checkpoints there
+    if gui is not None:
+        gui.renderer = renderer
+    # the playground's pull adds energy and its 'r' / 't' rewind or rebuild: no checkpoints there
     guard = Guard(sim, energy_jump=0.0 if gui is not None else DEFAULT_ENERGY_JUMP)
     snap = ckpts = None
     if gui is None:
@@ -506,27 +520,19 @@ def cmd_run(args) -> int:
         except (KeyError, TypeError, ValueError, IndexError) as e:
             csv_sink.close()
             raise _foreign(ck, f"its {_what_broke(e, 'guard state')} does not fit") from None
-    # frames 0..written["frame"] have their image, particle file and CSV row
-    written = {"frame": ck.frame if ck is not None else None}
-
-    def emit(row):
-        # the CSV row last: a row in the file means its frame's image (and particle file) exists
-        parts = sim.particles()
-        writer.write(sim.frame, renderer.render(parts))
-        if exporter is not None:
-            exporter.write(sim.frame, parts)
-        csv_sink.write(row)
-        written["frame"] = sim.frame
-
-    def keep_state():
-        """Snapshot the frame just written; checkpoint it when due."""
-        if snap is None:
-            return
-        with _DeferInterrupts():
-            snap.take(guard=guard.state(), render_vmax=renderer.vmax, wall_s=row["wall_s"],
-                      package_version=__version__)
-        if ckpts.due(sim.frame, last=sim.frame >= scene.time.frames):
-            ckpts.save(sim, snap)
+    # frames 0..outputs.last_written have their image, particle file and CSV row
+    outputs = FrameOutputs(writer, renderer, csv_sink, exporter,
+                           written_through=ck.frame if ck is not None else None)
+    tty = sys.stdout.isatty()
+    progress = _Progress(scene, key, quiet=args.quiet, tty=tty)
+    # the order is the contract: the guard sees a frame first (a failed frame is not written),
+    # then its files, then the console, then the snapshot of what was written
+    observers = [guard, outputs, progress]
+    if gui is not None:
+        observers.insert(0, gui)
+    if snap is not None:
+        observers.append(ckpt_mod.Keeper(snap, ckpts, scene.time.frames, lambda row: dict(
+            guard=guard.state(), render_vmax=renderer.vmax, wall_s=row["wall_s"], package_version=__version__)))
 
     def save_last_good(failed: str = None):
         """After a failed write: checkpoint the last complete frame if no checkpoint has it yet
@@ -535,7 +541,7 @@ def cmd_run(args) -> int:
         if snap is not None and snap.frame is not None and (not found or found[-1][0] < snap.frame) \
                 and failed != ckpt_mod.path_for(out, snap.frame):
             try:
-                with _DeferInterrupts():
+                with ckpt_mod.DeferInterrupts():
                     ckpts.save(sim, snap)
             except OutputError:
                 pass
@@ -545,53 +551,20 @@ def cmd_run(args) -> int:
     status = 0
     out_error = None
     t0 = time.perf_counter()
-    tty = sys.stdout.isatty()
     old_term = None
     if threading.current_thread() is threading.main_thread():
         old_term = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     try:
-        row = None
-        if ck is None:
-            row = sim.diagnostics(0.0)
-            failure = guard.check(row)
-            if failure is None:
-                emit(row)
-                keep_state()
-        else:
-            failure = None
-        frame0 = sim.frame
-        t_first = time.perf_counter()
-        while failure is None and sim.frame < scene.time.frames:
-            if gui is not None:
-                try:
-                    alive = gui.poll()          # opens the window on the first call
-                except RuntimeError as e:
-                    raise _gui_error(e) from None
-                if not alive:
-                    break
-                if gui.sim is not sim:     # 't' swapped in a solver with another scheme
-                    sim = gui.sim
-                    guard = Guard(sim, energy_jump=0.0)
-            steps, dt = sim.advance_frame()
-            row = sim.diagnostics(wall0 + time.perf_counter() - t0)
-            failure = guard.check(row)
-            if failure is not None:
-                break
-            emit(row)
-            if sim.frame == frame0 + 1:
-                runtime.record_cached(key)      # the kernels of every stage are compiled by now
-                t_first = time.perf_counter()
-            if not args.quiet:
-                left = scene.time.frames - sim.frame
-                done = sim.frame - frame0 - 1           # frames since the first (which compiles)
-                eta = _clock((time.perf_counter() - t_first) / done * left) if done > 0 else "--:--"
-                line = (f"frame {sim.frame:4d}/{scene.time.frames}  t = {sim.t:7.3f} s  dt = {dt:.2e} s "
-                        f"({steps} substeps)  max|v| = {row['max_speed']:.3g} m/s  wall {row['wall_s']:6.1f} s"
-                        f"  eta {eta}")
-                print(("\r" + line) if tty else line, end="" if tty else "\n", flush=True)
-            keep_state()
+        try:
+            end = sim.run(observers, wall0=wall0, first_row=ck is None)
+        except RuntimeError as e:
+            from taichi_apic.playground import WindowError
+            if isinstance(e, WindowError):
+                raise _gui_error(e) from None
+            raise
+        failure = end.stop.failure if end.stop is not None and end.stop.reason == "guard" else None
         if failure is not None:
-            if tty and not args.quiet:
+            if tty and not args.quiet and progress.lines:
                 print()
             msg = failure.message(scene.source)
             status = EXIT_BLOWUP
@@ -610,7 +583,7 @@ def cmd_run(args) -> int:
         msg = "\ninterrupted: frames and diagnostics written so far are kept"
         if snap is not None and snap.frame is not None:
             try:
-                with _DeferInterrupts():
+                with ckpt_mod.DeferInterrupts():
                     path = ckpts.save(sim, snap)
                 msg += (f"; the state of frame {snap.frame} is in {path}; continue with: "
                         f"taichi-apic run --resume {out}")
@@ -625,7 +598,7 @@ def cmd_run(args) -> int:
     finally:
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
-        if tty and not args.quiet:
+        if tty and not args.quiet and progress.lines:
             print()
         csv_sink.close()
         video = None
@@ -639,7 +612,7 @@ def cmd_run(args) -> int:
     if out_error is not None:
         # frames, CSV rows and checkpoints written before are complete (atomic writes)
         path = save_last_good(out_error.path)
-        print(_output_failure(out_error, out, written["frame"], path), file=sys.stderr)
+        print(_output_failure(out_error, out, outputs.last_written, path), file=sys.stderr)
         return EXIT_OUTPUT
     wall = time.perf_counter() - t0
     if not args.quiet:

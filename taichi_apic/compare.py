@@ -97,21 +97,27 @@ def variants(scene, solvers, transfers):
 
 
 def volume_of(sim) -> float:
-    """Material volume: sum of V0 J (MPM water) or V0 det F (solids); fluid: fluid cells x dx^dim."""
+    """Material volume: sum of V0 J (MPM water) or V0 det F (solids), V0 = m / rho of the
+    particle's material; fluid: fluid cells x dx^dim."""
     s = sim.solver
     if sim.scene.solver == "fluid":
         from taichi_apic.solvers.pressure import FLUID
         return float(np.count_nonzero(s.cell_type.to_numpy() == FLUID)) * s.dx ** s.dim
-    vol0 = sim.seeded.volume
-    if getattr(s, "J", None) is not None and getattr(s, "F", None) is None:
-        return float(np.sum(vol0 * s.J.to_numpy()))
-    if getattr(s, "F", None) is not None:
-        J = np.linalg.det(s.F.to_numpy())
-        if getattr(s, "J", None) is not None:
-            water = np.array([sim.scene.materials[k].model == "water" for k in s.mat.to_numpy()])
-            J = np.where(water, s.J.to_numpy(), J)
-        return float(np.sum(vol0 * J))
-    return float("nan")
+    st = s.state
+    n = st.count()
+    if not (st.has("F") or st.has("J")):
+        return float("nan")
+    mat = st.material.to_numpy()[:n]
+    rho = np.array([m.density for m in sim.plan.materials], float)
+    vol0 = st.m.to_numpy()[:n].astype(float) / rho[mat]
+    if st.has("F"):
+        J = np.linalg.det(st.F.to_numpy()[:n].astype(float))
+        if st.has("J"):
+            water = np.array([m.model == "water" for m in sim.plan.materials])[mat]
+            J = np.where(water, st.J.to_numpy()[:n], J)
+    else:
+        J = st.J.to_numpy()[:n]
+    return float(np.sum(vol0 * J))
 
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:
@@ -182,7 +188,7 @@ def run(args) -> int:
 def run_variant(name, label, scene, out, quiet):
     from taichi_apic.render.writer import write_png_atomic
     from taichi_apic.simulation import Simulation
-    from taichi_apic.sinks import FrameRenderer
+    from taichi_apic.outputs import FrameRenderer
     from taichi_apic.validation import DamBreak
     os.makedirs(os.path.join(out, "frames"), exist_ok=True)
     sim = Simulation(scene)
@@ -191,38 +197,43 @@ def run_variant(name, label, scene, out, quiet):
     rows = []
     wall = 0.0
 
-    def record():
-        parts = sim.particles()
-        d = sim.diagnostics(wall)
-        extra = sim.solver.extra_diagnostics() if hasattr(sim.solver, "extra_diagnostics") else {}
-        x = parts["x"]
-        rows.append({"frame": sim.frame, "time": sim.t, "wall_s": wall, "kinetic_energy": d["kinetic_energy"],
-                     "angular_momentum": d["angular_momentum"], "mass": d["mass"], "volume": volume_of(sim),
-                     "max_divergence": extra.get("max_divergence", float("nan")),
-                     "front_Z": dam.front(x) if dam else float("nan"),
-                     "height_H": dam.column_height(x) if dam else float("nan")})
-        write_png_atomic(os.path.join(out, "frames", f"{sim.frame:05d}.png"), renderer.render(parts))
-        return d
-
     import sys
 
     import taichi as ti
-    record()
-    status = "ok"
-    frame_walls = []
+    from taichi_apic.simulation import Stop
+
     tty = sys.stdout.isatty() and not quiet
-    for _ in range(scene.time.frames):
-        t0 = time.perf_counter()
-        sim.advance_frame()
-        ti.sync()
-        frame_walls.append(time.perf_counter() - t0)
-        wall += frame_walls[-1]
-        d = record()
-        if d["nonfinite"]:
-            status = f"non-finite values at frame {sim.frame}"
-            break
-        if tty:
-            print(f"   frame {sim.frame}/{scene.time.frames}  wall {wall:.1f} s", end="\r", flush=True)
+    frame_walls = []
+
+    class Recorder:
+        """Observer: metrics, frame image and timing of every frame; stops at non-finite values."""
+
+        def before_frame(self, sim):
+            self.t0 = time.perf_counter()
+
+        def computed(self, sim):
+            nonlocal wall
+            ti.sync()
+            frame_walls.append(time.perf_counter() - self.t0)
+            wall += frame_walls[-1]
+
+        def frame(self, sim, d):
+            parts = sim.particles()
+            x = parts["x"]
+            rows.append({"frame": sim.frame, "time": sim.t, "wall_s": wall, "kinetic_energy": d["kinetic_energy"],
+                         "angular_momentum": d["angular_momentum"], "mass": d["mass"], "volume": volume_of(sim),
+                         "max_divergence": d["max_divergence"] if d["max_divergence"] != "" else float("nan"),
+                         "front_Z": dam.front(x) if dam else float("nan"),
+                         "height_H": dam.column_height(x) if dam else float("nan")})
+            write_png_atomic(os.path.join(out, "frames", f"{sim.frame:05d}.png"), renderer.render(parts))
+            if d["nonfinite"]:
+                return Stop(f"non-finite values at frame {sim.frame}")
+            if tty and sim.frame > 0:
+                print(f"   frame {sim.frame}/{scene.time.frames}  wall {wall:.1f} s", end="\r", flush=True)
+            return None
+
+    end = sim.run([Recorder()])
+    status = "ok" if end.stop is None else end.stop.reason
     if tty:
         print()
     # the first frame includes compiling the kernels: time it apart

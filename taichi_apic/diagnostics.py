@@ -40,13 +40,15 @@ COUNT_COLUMNS = ("n_particles", "emitted", "removed", "not_emitted")
 
 @ti.data_oriented
 class Diagnostics:
-    """Reductions over a solver's particles (needs x, v, C, m; optional energy hook)."""
+    """Reductions over a solver's particles (``state``), its transfer's affine flag and D,
+    and its elastic-energy hook where it has one (``has_elastic_energy``)."""
 
-    def __init__(self, solver, affine: bool, D: float):
+    def __init__(self, solver):
         self.s = solver
+        self.state = solver.state
         self.dim = solver.dim
-        self.affine = affine
-        self.D = float(D)
+        self.affine = solver.transfer.affine
+        self.D = float(solver.transfer.D)
         nL = 1 if self.dim == 2 else 3
         self.mass = ti.field(ti.f64, ())
         self.P = ti.Vector.field(self.dim, ti.f64, ())
@@ -57,9 +59,7 @@ class Diagnostics:
         self.PE = ti.field(ti.f64, ())
         self.vmax = ti.field(ti.f64, ())
         self.bad = ti.field(ti.i32, ())
-        self.has_energy = hasattr(solver, "elastic_energy_density")
-        # a solver with emitters / sinks: only its first n_active particles are live
-        self.dynamic = getattr(solver, "n_active", None) is not None
+        self.has_energy = bool(solver.has_elastic_energy)
         # the channels' sample offsets and an f64 copy of the solver's stencil, for D_ap where
         # it is not a constant (linear weights)
         stencil = solver.transfer.stencil
@@ -70,7 +70,6 @@ class Diagnostics:
 
     @ti.kernel
     def reduce(self):
-        s = self.s
         self.mass[None] = 0
         self.P[None] = ti.zero(self.P[None])
         self.L[None] = ti.zero(self.L[None])
@@ -80,12 +79,8 @@ class Diagnostics:
         self.PE[None] = 0
         self.vmax[None] = 0
         self.bad[None] = 0
-        if ti.static(self.dynamic):
-            for p in range(s.n_active[None]):
-                self.add_particle(p)
-        else:
-            for p in s.x:
-                self.add_particle(p)
+        for p in range(self.state.live()):
+            self.add_particle(p)
 
     @ti.func
     def add_particle(self, p):
@@ -143,8 +138,7 @@ class Diagnostics:
 
     def row(self, frame, time, dt, substeps, wall_s):
         self.reduce()
-        P = self.P[None].to_numpy() if hasattr(self.P[None], "to_numpy") else list(self.P[None])
-        P = list(P) + [0.0] * (3 - self.dim)
+        P = [float(c) for c in self.P.to_numpy().reshape(-1)] + [0.0] * (3 - self.dim)
         L = self.L[None]
         L = float(L[0]) if self.dim == 2 else float(math.sqrt(sum(float(c) ** 2 for c in L)))
         vmax = float(self.vmax[None])
@@ -158,14 +152,13 @@ class Diagnostics:
                 **self.fluid_columns()}
 
     def fluid_columns(self):
-        extra = self.s.extra_diagnostics() if hasattr(self.s, "extra_diagnostics") else {}
-        out = {k: extra.get(k, "") for k in FLUID_COLUMNS}
-        counts = {"n_particles": self.s.n, "emitted": 0, "removed": 0, "not_emitted": 0}
-        em = self.s.emission_counts() if hasattr(self.s, "emission_counts") else {}
-        counts.update({k: em[k] for k in COUNT_COLUMNS if k in em})
-        out.update(counts)
-        # not a CSV column: the energy emitters added since frame 0 (the guard discounts it)
-        out["emitted_energy"] = float(em.get("emitted_energy", 0.0))
+        """The solver's own columns (the fluid's pressure solve; empty for the others), the
+        particle counts, and (not a CSV column) the energy emitters added since frame 0,
+        which the guard discounts."""
+        own = self.s.diagnostics()
+        out = {k: own.get(k, "") for k in FLUID_COLUMNS}
+        out.update({k: own[k] for k in COUNT_COLUMNS})
+        out["emitted_energy"] = float(own["emitted_energy"])
         return out
 
     def angular_momentum_vector(self):

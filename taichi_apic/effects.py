@@ -1,46 +1,89 @@
-"""Scene -> pipeline: which stages a step runs, in which order, and what each holds.
+"""Scene -> plan: everything a solver is built from, and the stages a step runs.
 
 This is pure Python (no Taichi), so ``taichi-apic check`` can print the plan
-without compiling anything, and the solvers read the same ``Plan`` to decide
-their ``ti.static`` branches: an effect that is absent here is never compiled.
+without compiling anything.  The solvers are built from the same ``Plan`` object
+(they never read the scene): its materials, gravity, colliders, wall band,
+pressure settings and sources decide their ``ti.static`` branches, and its stage
+list is the step they run (``Solver.stages`` turns each ``Stage`` into a call),
+so the printed pipeline and the executed one cannot disagree.  An effect that is
+absent here is never compiled.
+
+Stages from outside the solver (the playground's pull, a study's probe) are
+registered through ``plan(scene, extra=...)`` as ``Stage``\\ s with an ``after``
+(the stage they follow) and, for probes, a ``call``.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import List, Tuple
+from typing import Callable, List, Optional, Tuple
 
 MODEL_LABEL = {"water": "weakly compressible water (J-based)",
                "elastic": "fixed-corotated elastic",
                "snow": "snow (fixed-corotated + hardening)"}
+MIN_WALL = {1: 1, 2: 1, 3: 2}   # wall cells a B-spline stencil of each order needs
+VOLUME_CORRECTION = 20.0        # default rate (1/s) of the fluid's particle-volume drift correction
+CAPACITY_SLACK = 1.25           # default capacity: the interior filled at ppc, plus the volume correction's slack
 
 
 @dataclass(frozen=True)
 class Stage:
-    name: str          # also the kernel's name, as Taichi's profiler shows it
-    does: str          # one line: the equation or effect
+    name: str                      # also the stage kernel's name, as Taichi's profiler shows it
+    does: str                      # one line: the equation or effect
+    after: Optional[str] = None    # extra stages: the stage this one follows (None: last)
+    call: Optional[Callable] = None  # extra stages run by their registrant: call(solver, t, dt)
+
+
+@dataclass(frozen=True)
+class PressureSettings:
+    """The fluid's pressure projection (``scene.pressure`` with its defaults filled in)."""
+    kind: str = "mgpcg"
+    tol: float = 1e-5
+    max_iters: int = 500
+    jacobi_iters: Optional[int] = None
+    volume_correction: float = VOLUME_CORRECTION
 
 
 @dataclass
 class Plan:
+    """What a solver is built from (see the module docstring)."""
+    source: str                          # the scene file (for messages)
     solver: str
     dim: int
+    cells: Tuple[int, ...]
+    dx: float
+    size: Tuple[float, ...]
     scheme: str
     flip_alpha: float
     order: int
-    models: Tuple[str, ...]              # constitutive models present (by bodies)
-    gravity: Tuple[float, ...]
-    boundary: str
-    colliders: Tuple[str, ...]           # collider descriptions
-    plastic: bool
-    viscous: bool
-    stress: bool
-    dt_mode: str
+    materials: Tuple = ()                # the scene's Material records, by material index
+    used: Tuple[int, ...] = ()           # material indices present (bodies and emitters)
+    models: Tuple[str, ...] = ()         # constitutive models present
+    gravity: Tuple[float, ...] = ()
+    boundary: str = "slip"
+    wall: int = 1                        # wall band in cells (``wall_band``)
+    colliders: Tuple = ()                # the scene's Collider records
+    plastic: bool = False
+    viscous: bool = False
+    pressure: PressureSettings = field(default_factory=PressureSettings)
+    emitters: Tuple = ()
+    sinks: Tuple = ()
+    max_particles: Optional[int] = None
+    ppc_max: int = 1                     # the densest ppc of bodies and emitters (the capacity rule)
+    dt_mode: str = ""
     stages: List[Stage] = field(default_factory=list)
 
     @property
     def has_gravity(self) -> bool:
         return any(g != 0.0 for g in self.gravity)
+
+    @property
+    def dynamic(self) -> bool:
+        """A particle count that changes: emitters add, sinks remove."""
+        return bool(self.emitters or self.sinks)
+
+    def material_index(self, name: str) -> int:
+        return [m.name for m in self.materials].index(name)
 
     def stage_names(self) -> List[str]:
         return [s.name for s in self.stages]
@@ -59,6 +102,16 @@ class Plan:
             return f"FLIP (alpha = {self.flip_alpha:g}, PIC blend {1 - self.flip_alpha:g})"
         return self.scheme.upper()
 
+    def collider_text(self) -> Tuple[str, ...]:
+        return tuple(describe_collider(c) for c in self.colliders)
+
+
+def wall_band(wall_cells: int, order: int) -> int:
+    """The wall band in cells, for both solvers: ``domain.wall_cells`` raised to what the
+    stencil needs (1 cell for linear and quadratic B-splines, 2 for cubic), so a particle
+    anywhere in the interior has its whole stencil on the grid."""
+    return max(int(wall_cells), MIN_WALL[int(order)])
+
 
 def describe_collider(s) -> str:
     if s.type == "plane":
@@ -71,37 +124,29 @@ def describe_collider(s) -> str:
     return f"{geo} ({s.boundary}{fr})"
 
 
-def _collider_text(scene):
-    return tuple(describe_collider(c) for c in scene.colliders)
-
-
-CAPACITY_SLACK = 1.25      # default capacity: the interior filled at ppc, plus the volume correction's slack
-
-
-def interior_cells(scene) -> int:
-    """Cells inside the fluid solver's wall band (the band is at least the stencil's minimum)."""
-    d = scene.domain
-    order = getattr(scene.transfer, "order", 2)
-    wall = max(d.wall_cells, 2 if order == 3 else 1)
+def interior_cells(plan: Plan) -> int:
+    """Cells inside the wall band."""
     n = 1
-    for c in d.cells:
-        n *= max(c - 2 * wall, 0)
+    for c in plan.cells:
+        n *= max(c - 2 * plan.wall, 0)
     return n
 
 
-def particle_capacity(scene, n_initial: int) -> int:
-    """How many particles the solver allocates.
+def particle_capacity(plan, n_initial: int) -> int:
+    """How many particles the solver allocates (``plan`` may also be a scene).
 
     Without emitters: exactly the seeded count.  With emitters: ``max_particles`` if the
-    scene sets it, else ``ceil(1.25 * ppc_max * interior cells)``, enough for liquid at the
-    densest ppc (emitters and bodies) filling the whole tank inside the wall band, with the
-    25 % over-packing the volume correction leaves alone; never below the seeded count."""
-    if not getattr(scene, "emitters", ()):
+    scene sets it, else ``ceil(1.25 * ppc_max * interior cells)``, enough for material at the
+    densest ppc (emitters and bodies) filling the whole domain inside the wall band, with the
+    25 % over-packing the fluid's volume correction leaves alone; never below the seeded count."""
+    if not isinstance(plan, Plan):
+        plan = build_plan(plan)
+    if not plan.emitters:
         return int(n_initial)
-    if getattr(scene, "max_particles", None) is not None:
-        return int(scene.max_particles)
-    ppc = max([e.ppc for e in scene.emitters] + [b.ppc for b in scene.bodies])
-    return max(int(n_initial), int(math.ceil(CAPACITY_SLACK * ppc * interior_cells(scene))))
+    if plan.max_particles is not None:
+        return int(plan.max_particles)
+    ppc = plan.ppc_max
+    return max(int(n_initial), int(math.ceil(CAPACITY_SLACK * ppc * interior_cells(plan))))
 
 
 def emitter_rate(e, dx: float, dim: int):
@@ -119,15 +164,46 @@ def describe_region(r) -> str:
     return f"{'disk' if len(r.center) == 2 else 'sphere'} centre {tuple(r.center)} radius {r.radius}"
 
 
-def plan(scene) -> Plan:
-    """The pipeline a scene calls for (see module docstring)."""
-    used = []
-    for b in scene.bodies:
-        m = scene.material(b.material).model
-        if m not in used:
-            used.append(m)
-    mats_used = [scene.material(n) for n in dict.fromkeys(b.material for b in scene.bodies)]
+def pressure_settings(scene) -> PressureSettings:
+    p = scene.pressure
+    return PressureSettings(kind=p.kind or "mgpcg", tol=1e-5 if p.tol is None else float(p.tol),
+                            max_iters=500 if p.max_iters is None else int(p.max_iters),
+                            jacobi_iters=p.jacobi_iters,
+                            volume_correction=VOLUME_CORRECTION if p.volume_correction is None
+                            else float(p.volume_correction))
+
+
+def plan(scene, extra=()) -> Plan:
+    """The plan a scene calls for, with ``extra`` stages registered from outside (see the
+    module docstring)."""
+    p = build_plan(scene)
+    for s in extra:
+        names = p.stage_names()
+        if s.name in names:
+            raise ValueError(f"stage {s.name!r} is in the plan already")
+        if s.after is None:
+            p.stages.append(s)
+        elif s.after not in names:
+            raise ValueError(f"stage {s.name!r} follows {s.after!r}, which this plan does not run "
+                             f"(stages: {', '.join(names)})")
+        else:
+            p.stages.insert(names.index(s.after) + 1, s)
+    return p
+
+
+def build_plan(scene) -> Plan:
+    used_models, used = [], []
+    emitters = tuple(scene.emitters)
+    for name in [b.material for b in scene.bodies] + [e.material for e in emitters]:
+        k = scene.material_index(name)
+        if k not in used:
+            used.append(k)
+        m = scene.materials[k].model
+        if m not in used_models:
+            used_models.append(m)
+    mats_used = [scene.materials[k] for k in used]
     viscous = any(m.model == "water" and m.viscosity > 0 for m in mats_used)
+    order = scene.transfer.order
     t = scene.time
     if t.dt is not None:
         dt_mode = f"fixed dt = {t.dt:g} s, {t.fps:g} frames/s"
@@ -138,15 +214,17 @@ def plan(scene) -> Plan:
         dt_mode = (f"adaptive: dt = min({t.cfl:g} dx/max|v|, {t.wave_cfl:g} dx/c_p, "
                    + ("dx^2/(2 dim nu), " if viscous else "") + f"{t.max_dt:g} s), "
                    f"substeps fill each 1/{t.fps:g} s frame exactly")
-    p = Plan(solver=scene.solver, dim=scene.dim, scheme=scene.transfer.scheme,
-             flip_alpha=scene.transfer.flip_alpha, order=getattr(scene.transfer, "order", 2),
-             models=tuple(used), gravity=tuple(scene.gravity), boundary=scene.domain.boundary,
-             colliders=_collider_text(scene), plastic="snow" in used, viscous=viscous,
-             stress=scene.solver == "mpm", dt_mode=dt_mode)
-    if scene.solver == "mpm":
-        p.stages = _mpm_stages(p, mats_used)
-    else:
-        p.stages = _fluid_stages(p, scene)
+    d = scene.domain
+    p = Plan(source=scene.source, solver=scene.solver, dim=scene.dim, cells=tuple(d.cells), dx=float(d.dx),
+             size=tuple(float(s) for s in d.size), scheme=scene.transfer.scheme,
+             flip_alpha=scene.transfer.flip_alpha, order=order, materials=tuple(scene.materials),
+             used=tuple(sorted(used)), models=tuple(used_models), gravity=tuple(float(g) for g in scene.gravity),
+             boundary=d.boundary, wall=wall_band(d.wall_cells, order), colliders=tuple(scene.colliders),
+             plastic="snow" in used_models, viscous=viscous, pressure=pressure_settings(scene),
+             emitters=emitters, sinks=tuple(scene.sinks), max_particles=scene.max_particles,
+             ppc_max=max([e.ppc for e in emitters] + [b.ppc for b in scene.bodies]), dt_mode=dt_mode)
+    stages = _mpm_stages(p, mats_used) if scene.solver == "mpm" else _fluid_stages(p)
+    p.stages = _source_stages(p) + stages + _sink_stages(p)
     return p
 
 
@@ -165,9 +243,9 @@ def _grid_forces(p: Plan) -> str:
     parts = ["v_i = (m v)_i / m_i"]
     if p.has_gravity:
         parts.append(f"gravity {tuple(p.gravity)}")
-    parts.append(f"{p.boundary} walls")
+    parts.append(f"{p.boundary} walls ({p.wall}-cell band)")
     if p.colliders:
-        parts.append(f"{len(p.colliders)} collider(s): " + "; ".join(p.colliders))
+        parts.append(f"{len(p.colliders)} collider(s): " + "; ".join(p.collider_text()))
     return ", ".join(parts)
 
 
@@ -187,12 +265,10 @@ def _mpm_stages(p: Plan, mats) -> List[Stage]:
     return st
 
 
-def _fluid_stages(p: Plan, scene) -> List[Stage]:
+def _fluid_stages(p: Plan) -> List[Stage]:
     """The MAC-fluid step (``solvers/fluid.py``); names are the solver's stage kernels."""
-    d = scene.domain
-    wall = max(d.wall_cells, 2 if p.order == 3 else 1)
-    solids = f"{wall}-cell wall band" + (f", {len(p.colliders)} collider(s) (SDF < 0 at the cell centre)"
-                                         if p.colliders else "")
+    solids = f"{p.wall}-cell wall band" + (f", {len(p.colliders)} collider(s) (SDF < 0 at the cell centre)"
+                                           if p.colliders else "")
     bc = {"slip": "u.n = 0 on solid faces",
           "separate": "u.n = 0 on solid faces, but the fluid may leave (u.n >= 0 kept)",
           "sticky": "u = 0 on solid faces and on tangential faces beside them"}[p.boundary]
@@ -203,36 +279,42 @@ def _fluid_stages(p: Plan, scene) -> List[Stage]:
         forces.append(f"gravity {tuple(p.gravity)}")
     forces.append(f"{p.boundary} walls: {bc}")
     if p.colliders:
-        forces.append("colliders: " + "; ".join(p.colliders))
-    pr = getattr(scene, "pressure", None)
-    kind = getattr(pr, "kind", None) or "mgpcg"
-    tol = getattr(pr, "tol", None)
-    tol = 1e-5 if tol is None else tol
-    st = []
-    emitters = getattr(scene, "emitters", ())
-    if emitters:
-        parts = []
-        for e in emitters:
-            how = ("keep full" if e.mode == "fill"
-                   else f"<= {emitter_rate(e, d.dx, scene.dim):.4g} particles/s")
-            on = f", t in [{e.start:g}, {'inf' if e.stop is None else f'{e.stop:g}'}) s"
-            nozzle = ", holds v inside" if e.set_velocity else ""
-            parts.append(f"{describe_region(e)} {how}, v = {tuple(e.velocity)}{nozzle}{on}")
-        st.append(Stage("emit", "new particles in empty sub-cells (ppc^(1/dim) per cell axis, jittered), "
-                                "C = 0: " + "; ".join(parts)))
-    st += [Stage("mark_cells", f"SOLID: {solids}; FLUID: holds a particle; else AIR"),
+        forces.append("colliders: " + "; ".join(p.collider_text()))
+    ps = p.pressure
+    st = [Stage("mark_cells", f"SOLID: {solids}; FLUID: holds a particle; else AIR"),
           Stage("clear_grid", "zero face mass and momentum"),
           Stage("p2g", _transfer_p2g(p).replace(" (+ force-free copy for v_old)", "") + " per face channel"),
           Stage("grid_update", ", ".join(forces))]
     if p.viscous:
         st.append(Stage("viscosity", "explicit u += dt nu lap u on faces with mass (dt <= dx^2 / (2 dim nu))"))
+    nozzle = "; emitter nozzles are an inflow boundary" if any(e.set_velocity for e in p.emitters) else ""
     st += [Stage("project", f"A q = -dx div u* (+ volume-drift term) on fluid cells, u -= grad q; "
-                            f"q = 0 in air, Neumann at solids; {kind}, tol {tol:g}"),
+                            f"q = 0 in air, Neumann at solids{nozzle}; {ps.kind}, tol {ps.tol:g}"),
            Stage("extrapolate", f"{p.order + 2} rounds: unknown faces take the mean of known neighbours"),
            Stage("g2p", _transfer_g2p(p) + " per component"),
            Stage("advect", "RK2 midpoint through the grid velocity; out of colliders, into the interior")]
-    sinks = getattr(scene, "sinks", ())
-    if sinks:
-        st.append(Stage("sink", "delete particles inside " + "; ".join(describe_region(s) for s in sinks)
-                                + " (stable compaction, order kept)"))
     return st
+
+
+def _source_stages(p: Plan) -> List[Stage]:
+    """``emit`` (first in the substep, at its start time): ``sources.py``."""
+    if not p.emitters:
+        return []
+    parts = []
+    for e in p.emitters:
+        how = ("keep full" if e.mode == "fill"
+               else f"<= {emitter_rate(e, p.dx, p.dim):.4g} particles/s")
+        on = f", t in [{e.start:g}, {'inf' if e.stop is None else f'{e.stop:g}'}) s"
+        nozzle = ", holds v inside" if e.set_velocity else ""
+        parts.append(f"{describe_region(e)} {e.material} {how}, v = {tuple(e.velocity)}{nozzle}{on}")
+    fresh = "C = 0" + (", F = I, J = 1" if p.solver == "mpm" else "")
+    return [Stage("emit", f"new particles in empty sub-cells (ppc^(1/dim) per cell axis, jittered), "
+                          f"{fresh}: " + "; ".join(parts))]
+
+
+def _sink_stages(p: Plan) -> List[Stage]:
+    """``sink`` (last in the substep): ``sources.py``."""
+    if not p.sinks:
+        return []
+    return [Stage("sink", "delete particles inside " + "; ".join(describe_region(s) for s in p.sinks)
+                          + " (stable compaction, order kept)")]

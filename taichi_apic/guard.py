@@ -77,11 +77,7 @@ def _is_matrix(f) -> bool:
 
 def float_fields(solver):
     """The solver's per-particle float fields (what the non-finite test reads)."""
-    if hasattr(solver, "particle_fields"):
-        fields = list(solver.particle_fields())
-    else:   # a solver without particle_fields(): the state every solver has
-        fields = [getattr(solver, k) for k in ("x", "v", "C", "m")]
-    return [f for f in fields if f.dtype in (ti.f32, ti.f64)]
+    return [f for f in solver.state.fields().values() if f.dtype in (ti.f32, ti.f64)]
 
 
 @ti.data_oriented
@@ -90,19 +86,17 @@ class ParticleScan:
 
     def __init__(self, solver):
         self.s = solver
+        self.state = st = solver.state
         self.dim = solver.dim
-        self.n = solver.n               # allocated particles: also the "none found" index
-        self.dynamic = getattr(solver, "n_active", None) is not None
+        self.n = st.n                   # allocated particles: also the "none found" index
         self.size = tuple(float(c) for c in solver.size)
         self.fields = float_fields(solver)
         # per field: the element shape, () scalar, (n,) vector, (n, m) matrix, and dtype
         self.shapes = [(() if not _is_matrix(f) else (f.n,) if f.ndim == 1 else (f.n, f.m))
                        for f in self.fields]
         self.dtypes = [f.dtype for f in self.fields]
-        self.has_F = getattr(solver, "F", None) is not None
-        self.has_J = getattr(solver, "J", None) is not None
-        self.has_Jp = getattr(solver, "Jp", None) is not None
-        self.has_solid_test = hasattr(solver, "is_solid")
+        self.has_F, self.has_J, self.has_Jp = st.has("F"), st.has("J"), st.has("Jp")
+        self.has_solid_test = bool(solver.has_solid_test)
         self.n_bad = ti.field(ti.i32, ())
         self.first_bad = ti.field(ti.i32, ())
         self.n_out = ti.field(ti.i32, ())
@@ -164,11 +158,7 @@ class ParticleScan:
 
     @ti.func
     def live(self):
-        """Live particles: the first n_active with emitters / sinks, else all of them."""
-        n = self.n
-        if ti.static(self.dynamic):
-            n = self.s.n_active[None]
-        return n
+        return self.state.live()
 
     @ti.kernel
     def scan(self):
@@ -315,9 +305,7 @@ class Guard:
             energy_budget = DEFAULT_ENERGY_BUDGET if self.energy_jump > 0 else 0.0
         self.energy_budget = float(energy_budget)
         # snow models count inversions and capped hardening in their return mapping
-        models = getattr(sim.solver, "models", {}) or {}
-        self.snow = [(k, m) for k, m in sorted(models.items()) if getattr(m, "plastic", False)
-                     and hasattr(m, "events")]
+        self.snow = list(sim.solver.material_events())
         sc = sim.scene
         self.g = tuple(float(c) for c in sc.gravity)
         self.size = tuple(float(c) for c in sc.domain.size)
@@ -401,8 +389,18 @@ class Guard:
             parts.append(f"{n} particle{'s' if n != 1 else ''} hold{'s' if n == 1 else ''} J_p <= 0 "
                          f"(lowest {st['Jp_min']:.3g})")
         return "; ".join(parts)
+    # -- as an observer of Simulation.run ---------------------------------------
+    def frame(self, sim, row):
+        """Check the frame just computed; a failure stops the run (``Stop("guard", failure)``)."""
+        from taichi_apic.simulation import Stop
+        failure = self.check(row)
+        return Stop("guard", failure) if failure is not None else None
+
     # -- the check ------------------------------------------------------------
     def check(self, row) -> Optional[GuardFailure]:
+        if self.scan.s is not self.sim.solver:      # the playground rebuilt the solver
+            self.scan = ParticleScan(self.sim.solver)
+            self.snow = list(self.sim.solver.material_events())
         st = self.scan.run()
         self.last = st
         ev = self.snow_events()
@@ -428,7 +426,7 @@ class Guard:
             detail = (f"{st['outside']} particle{'s' if st['outside'] != 1 else ''} left the domain "
                       f"(up to {st['outside_by']:.3g} m outside [0, size])")
             return self._fail("outside", row, st, detail, st["worst_outside"])
-        if getattr(self.sim, "stopped_early", False):
+        if self.sim.stopped_early:
             detail = (f"the adaptive dt collapsed to {self.sim.solver.stable_dt(*self._dt_args()):.3g} s "
                       f"(max|v| = {st['max_speed']:.3g} m/s), so the frame could not be finished")
             return self._fail("dt", row, st, detail, st["fastest"])
@@ -482,17 +480,17 @@ class Guard:
     # -- the message ------------------------------------------------------------
     def worst_particle(self, idx: int) -> dict:
         s = self.sim.solver
-        live = s.active_count() if hasattr(s, "active_count") else s.n
+        live = s.count()
         if not 0 <= idx < live:
             return {}
         import numpy as np
         x = [float(c) for c in np.asarray(s.x[idx].to_numpy(), float)]
         v = [float(c) for c in np.asarray(s.v[idx].to_numpy(), float)]
-        k = int(s.mat[idx])
+        k = int(s.material[idx])
         mat = self.sim.scene.materials[k]
         out = {"index": idx, "material": mat.name, "model": mat.model, "x": x,
                "speed": math.sqrt(sum(c * c for c in v))}
-        if getattr(s, "F", None) is not None and mat.model != "water":
+        if s.state.has("F") and mat.model != "water":
             F = np.asarray(s.F[idx].to_numpy(), float)
             with np.errstate(all="ignore"):
                 out["detF"] = float(np.linalg.det(F)) if np.isfinite(F).all() else math.nan
@@ -516,10 +514,10 @@ class Guard:
         if scene.solver == "fluid":
             # incompressible: no sound speed to raise; what adds energy is the packing correction
             # pushing over-packed cells apart (bodies or emitters seeded into the wall band, say)
-            dom = scene.domain
-            soft = (f", or a smaller pressure.volume_correction (now {self.sim.solver.kappa:g} 1/s), and check "
-                    f"that no body or emitter reaches into the {dom.wall_cells}-cell wall band "
-                    f"({dom.wall_cells * self.sim.solver.dx:.3g} m from each wall)")
+            plan = self.sim.plan
+            soft = (f", or a smaller pressure.volume_correction (now {plan.pressure.volume_correction:g} 1/s), "
+                    f"and check that no body or emitter reaches into the {plan.wall}-cell wall band "
+                    f"({plan.wall * plan.dx:.3g} m from each wall)")
         elif (mat is not None and mat.model == "water") or (mat is None and waters and not solids):
             m = mat or waters[0]
             # weakly compressible water needs its sound speed well above the flow speed

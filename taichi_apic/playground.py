@@ -9,20 +9,34 @@ The window shows the offscreen renderer's frames (2D and 3D alike) in a
     left mouse drag: pull the material toward the cursor
 
 The event logic (``Playground.handle``) is separate from the window, so tests
-feed it events headless.  The pull is a grid stage that exists only while the
-playground runs: batch runs never compile it.
+feed it events headless.  The pull is a stage registered in the plan (after the grid
+update: MPM nodes, or the fluid's faces before the projection keeps the pulled flow
+divergence-free) that exists only while the playground runs: batch runs never compile
+it.  The playground is an observer of ``Simulation.run``: before each frame it polls
+the window.
 """
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
+
+from taichi_apic.effects import Stage
 
 CYCLE = ("pic", "flip", "apic", "rpic")
 
 
+class WindowError(RuntimeError):
+    """Taichi could not open or drive the window (no display, no GL)."""
+
+
 class Playground:
-    def __init__(self, sim, renderer, window=None, pull_strength=30.0, pull_radius=None):
+    def __init__(self, sim, renderer=None, window=None, pull_strength=30.0, pull_radius=None):
+        """``sim``: a Simulation (rebuilt with the pull stage if its plan lacks it), or a scene
+        to build one for."""
+        from taichi_apic.simulation import Simulation
+        if not isinstance(sim, Simulation):
+            sim = Simulation(sim, extra_stages=[self.pull_stage()])
+        elif "pull" not in sim.plan.stage_names():
+            sim = sim.with_stages([self.pull_stage()])
         self.sim = sim
         self.renderer = renderer
         self.window = window
@@ -32,23 +46,17 @@ class Playground:
         self.cursor = None                       # world position of the pull target
         self.pull_strength = pull_strength      # acceleration per metre of distance (1/s^2)
         self.pull_radius = pull_radius or 0.1 * max(sim.scene.domain.size)
-        self._install_pull()
 
     # -- the pull stage --------------------------------------------------------
-    def _install_pull(self):
-        solver = self.sim.solver
+    def pull_stage(self) -> Stage:
+        return Stage("pull", "playground: grid velocity within the radius of the cursor accelerates "
+                             "toward it (a damped spring)", after="grid_update", call=self._pull)
 
-        def pull(dt):
-            if self.pulling and self.cursor is not None:
-                c = np.zeros(3)
-                c[:len(self.cursor)] = self.cursor
-                solver.pull(dt, c, self.pull_strength, self.pull_radius)
-
-        # the pull sits between the grid update and G2P: run the stage kernels unfused
-        calls = [c for c in self.sim.solver.stage_calls(fused=False) if c[0] != "pull"]
-        at = [n for n, _ in calls].index("grid_update") + 1
-        calls.insert(at, ("pull", pull))
-        self.sim.calls = calls
+    def _pull(self, solver, t, dt):
+        if self.pulling and self.cursor is not None:
+            c = np.zeros(3)
+            c[:len(self.cursor)] = self.cursor
+            solver.pull(dt, c, self.pull_strength, self.pull_radius)
 
     # -- event logic -----------------------------------------------------------
     def handle(self, kind: str, key: str = "", pos=None):
@@ -71,20 +79,21 @@ class Playground:
             self.cursor = pos
 
     def reset(self):
-        self.sim.solver.load(self.sim.seeded)
-        self.sim.frame, self.sim.t = 0, 0.0
+        self.sim.reset()
 
     def cycle_transfer(self):
-        from taichi_apic.simulation import Simulation
-        old = self.sim
-        scheme = CYCLE[(CYCLE.index(old.scene.transfer.scheme) + 1) % len(CYCLE)]
-        scene = replace(old.scene, transfer=replace(old.scene.transfer, scheme=scheme))
-        new = Simulation(scene, precision=old.precision, seeded=old.seeded, fused=False)
-        new.solver.copy_state_from(old.solver)
-        new.frame, new.t = old.frame, old.t
-        self.sim = new
-        self._install_pull()
+        scheme = CYCLE[(CYCLE.index(self.sim.scene.transfer.scheme) + 1) % len(CYCLE)]
+        self.sim.switch_transfer(scheme)
         return scheme
+
+    # -- as an observer of Simulation.run ----------------------------------------
+    def before_frame(self, sim):
+        from taichi_apic.simulation import Stop
+        try:
+            alive = self.poll()          # opens the window on the first call
+        except RuntimeError as e:
+            raise WindowError(str(e)) from None
+        return None if alive else Stop("closed")
 
     # -- the window ------------------------------------------------------------
     def _world(self, mouse):

@@ -39,16 +39,19 @@ def _bounds(b, dim):
     return c - b.radius, c + b.radius
 
 
-def taylor_green(b, pts):
-    """U (sin(pi X) cos(pi Y), -cos(pi X) sin(pi Y)) over the body's bounding box (X, Y in [0, 1]):
-    the normal velocity vanishes on the box's faces, so in a closed box it is a steady
-    inviscid flow (Taylor-Green vortex, one cell)."""
-    lo, hi = _bounds(b, pts.shape[1])
-    X = np.pi * (pts[:, 0] - lo[0]) / (hi[0] - lo[0])
-    Y = np.pi * (pts[:, 1] - lo[1]) / (hi[1] - lo[1])
-    v = np.zeros_like(pts)
-    v[:, 0] = b.field_speed * np.sin(X) * np.cos(Y)
-    v[:, 1] = -b.field_speed * np.cos(X) * np.sin(Y)
+def taylor_green_velocity(x, lo, hi, speed=1.0, k=1):
+    """The Taylor-Green vortex over the box [lo, hi] (the one definition every scene, study and
+    test uses): U (sin(k pi X) cos(k pi Y), -cos(k pi X) sin(k pi Y)), X, Y = (x - lo) / (hi - lo)
+    on the first two axes, U = ``speed`` (m/s).  The normal velocity vanishes on the box's
+    faces, so in a closed box it is a steady inviscid flow (k x k cells of the vortex)."""
+    x = np.asarray(x, float)
+    lo = np.broadcast_to(np.asarray(lo, float), (x.shape[1],))
+    hi = np.broadcast_to(np.asarray(hi, float), (x.shape[1],))
+    X = k * np.pi * (x[:, 0] - lo[0]) / (hi[0] - lo[0])
+    Y = k * np.pi * (x[:, 1] - lo[1]) / (hi[1] - lo[1])
+    v = np.zeros_like(x)
+    v[:, 0] = speed * np.sin(X) * np.cos(Y)
+    v[:, 1] = -speed * np.cos(X) * np.sin(Y)
     return v
 
 
@@ -56,7 +59,8 @@ def rigid_velocity(b, pts):
     dim = pts.shape[1]
     v = np.zeros_like(pts)
     if getattr(b, "velocity_field", "none") == "taylor_green":
-        v += taylor_green(b, pts)
+        lo, hi = _bounds(b, dim)
+        v += taylor_green_velocity(pts, lo, hi, b.field_speed)
     if b.velocity is not None:
         v += np.asarray(b.velocity, float)
     w = np.asarray(b.angular_velocity, float)

@@ -1,15 +1,35 @@
-"""Scene -> running simulation: state + pipeline + the frame loop.
+"""Scene -> running simulation: plan, solver, clock, and the one frame loop.
 
-``Simulation`` owns no I/O: per-frame sinks (CSV, renderer, exporters) read
-its state between frames.  Substeps fill each frame exactly: with an adaptive
-dt the step is ``remaining / ceil(remaining / dt_stable)``; a fixed dt that does
-not divide the frame is shortened to ``frame_dt / ceil(frame_dt / dt)``.
+``Simulation`` owns no I/O.  ``run(observers)`` is the only frame loop: everything that
+reads a running simulation between frames (the guard, the diagnostics CSV, the renderer,
+exporters, checkpoints, progress lines, the playground's window, a study's measurements)
+is an *observer*, called in the order given::
+
+    obs.start(sim)              once, before the first frame (may return a Stop)
+    obs.before_frame(sim)       before each frame is computed (may return a Stop)
+    obs.computed(sim)           right after, before its diagnostics (for timing it alone)
+    obs.frame(sim, row)         after frame 0 (unless resumed) and each frame after,
+                                with its diagnostics row (may return a Stop)
+    obs.finish(sim, end)        once, with how the run ended (``RunEnd``)
+
+(every method is optional).  An observer that returns a ``Stop`` ends the run there: the
+observers after it do not see that frame.  Exceptions (Ctrl-C, a failed write) leave
+``run`` unchanged, for the caller to handle.
+
+Stages that act inside the step (the playground's pull, a study's probe) are not
+observers: they are registered in the plan (``extra_stages``, see ``effects.plan``).
+
+Substeps fill each frame exactly: with an adaptive dt the step is
+``remaining / ceil(remaining / dt_stable)``; a fixed dt that does not divide the frame
+is shortened to ``frame_dt / ceil(frame_dt / dt)``.
 """
 from __future__ import annotations
 
+import importlib
 import math
-import sys
 import time as _time
+from dataclasses import dataclass, replace
+from typing import Optional
 
 import taichi as ti
 
@@ -19,28 +39,63 @@ from taichi_apic.seeding import seed_scene
 
 MAX_SUBSTEPS = 10 ** 6      # per frame; more means the adaptive dt collapsed (a blow-up)
 
+# scene.solver -> the class that implements it (``solvers/base.py``'s contract)
+SOLVERS = {"mpm": "taichi_apic.solvers.mpm:MPMSolver",
+           "fluid": "taichi_apic.solvers.fluid:FluidSolver"}
+
+
+def solver_class(name: str):
+    module, cls = SOLVERS[name].split(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+@dataclass
+class Stop:
+    """What an observer returns to end a run: why (``reason``) and, for a guard failure,
+    the failure itself."""
+    reason: str
+    failure: object = None
+
+
+@dataclass
+class RunEnd:
+    status: str                         # "done" | the Stop's reason
+    stop: Optional[Stop] = None
+    frames: int = 0                     # frames computed by this run() call
+
 
 class Simulation:
-    def __init__(self, scene, precision=None, p2g_mode=None, seeded=None, fused=True):
+    def __init__(self, scene, precision=None, p2g_mode=None, seeded=None, fused=True, extra_stages=(),
+                 solver_cls=None):
         self.scene = scene
         self.precision = precision or scene.output.precision
-        self.plan = effects.plan(scene)
+        self.extra_stages = tuple(extra_stages)
+        self.plan = effects.plan(scene, extra=self.extra_stages)
         self.seeded = seeded if seeded is not None else seed_scene(scene)
-        if p2g_mode is None:
-            p2g_mode = default_p2g_mode()
-        if scene.solver == "mpm":
-            from taichi_apic.solvers.mpm import MPMSolver
-            self.solver = MPMSolver(scene, self.plan, self.seeded, self.precision, p2g_mode)
-        else:
-            from taichi_apic.solvers.fluid import FluidSolver
-            self.solver = FluidSolver(scene, self.plan, self.seeded, self.precision, p2g_mode)
-        if hasattr(self.solver, "clock"):
-            self.solver.clock = lambda: self.t       # emitters switch on and off with the sim's time
-        self.diag = Diagnostics(self.solver, affine=self.solver.transfer.affine, D=self.solver.transfer.D)
-        self.calls = self.solver.stage_calls(fused=fused)
+        self.p2g_mode = p2g_mode if p2g_mode is not None else default_p2g_mode()
+        self.solver_cls = solver_cls or solver_class(scene.solver)
+        self.fused = fused
+        self.stage_timing = False
+        self.notices = []              # one-line messages of the last frame (capacity full, ...)
+        self._build_solver()
+        self.reset_clock()
+
+    def _build_solver(self):
+        self.solver = self.solver_cls(self.plan, self.seeded, self.precision, self.p2g_mode)
+        self.diag = Diagnostics(self.solver)
+        self.use_fused(self.fused)
+
+    def use_fused(self, fused: bool):
+        """Run the solver's fused step (fewer launches) or one call per plan stage (per-stage
+        timing).  Resets the per-stage timers."""
+        self.fused = fused
+        self.calls = self.solver.stages(fused=fused)
+        self.stage_seconds = {name: 0.0 for name, _ in self.calls}
+
+    def reset_clock(self):
         self.frame = 0
         self.t = 0.0
-        self.frame_dt = 1.0 / scene.time.fps
+        self.frame_dt = 1.0 / self.scene.time.fps
         self.last_dt = 0.0
         self.last_substeps = 0
         self.steps = 0                 # substeps since frame 0 (kept in checkpoints)
@@ -48,29 +103,59 @@ class Simulation:
         self.frame_min_dt = 0.0        # smallest substep of the last frame
         self.stopped_early = False     # a frame ended early: no finite dt was left (a blow-up)
         self.stage_seconds = {name: 0.0 for name, _ in self.calls}
-        self.stage_timing = False
+
+    def reset(self):
+        """Back to the seeded state at t = 0 (particles, sources, clock, stage timers)."""
+        self.solver.load(self.seeded)
+        self.reset_clock()
+
+    def retime(self, scene):
+        """Take ``scene``'s time settings (fps, frames, dt, CFL numbers) and pressure tolerance
+        and solver kind: what may change without rebuilding the solver."""
+        self.scene = scene
+        self.frame_dt = 1.0 / scene.time.fps
+        if scene.solver == "fluid":
+            ps = effects.pressure_settings(scene)
+            self.solver.pressure.kind = ps.kind
+            self.solver.pressure.tol = ps.tol
+
+    def with_stages(self, stages) -> "Simulation":
+        """A new simulation of the same scene, seeding, precision and P2G mode whose plan also
+        runs ``stages`` (registered like ``extra_stages``)."""
+        return Simulation(self.scene, precision=self.precision, p2g_mode=self.p2g_mode, seeded=self.seeded,
+                          fused=self.fused, extra_stages=self.extra_stages + tuple(stages),
+                          solver_cls=self.solver_cls)
+
+    def switch_transfer(self, scheme: str):
+        """Rebuild the solver with another transfer scheme, keeping the particles and the clock."""
+        old = self.solver
+        self.scene = replace(self.scene, transfer=replace(self.scene.transfer, scheme=scheme))
+        self.plan = effects.plan(self.scene, extra=self.extra_stages)
+        self._build_solver()
+        self.solver.copy_state_from(old)
 
     @property
     def n_particles(self) -> int:
         """Live particles now (emitters add, sinks remove)."""
-        s = self.solver
-        return s.active_count() if hasattr(s, "active_count") else s.n
+        return self.solver.count()
 
     @property
     def capacity(self) -> int:
         """Particles allocated (what a renderer must be able to draw)."""
         return self.solver.n
 
+    # ---------------------------------------------------------------- stepping
     def substep(self, dt: float):
+        t = self.t
         if self.stage_timing:
             for name, call in self.calls:
                 t0 = _time.perf_counter()
-                call(dt)
+                call(t, dt)
                 ti.sync()
                 self.stage_seconds[name] += _time.perf_counter() - t0
         else:
             for _, call in self.calls:
-                call(dt)
+                call(t, dt)
 
     def next_dt(self, remaining: float) -> float:
         tm = self.scene.time
@@ -112,14 +197,50 @@ class Simulation:
         self.steps += steps
         self.frame_min_dt = dt_min if steps else 0.0
         self.min_dt = min(self.min_dt, dt_min)
-        warn = getattr(self.solver, "capacity_warning", None)
-        msg = warn() if warn is not None else None
-        if msg:
-            print(msg, file=sys.stderr)
+        self.notices = self.solver.notices()
         return steps, dt
 
-    # -- checkpoint support: the host-side part of the state (the device part is
-    #    ``checkpoint.state_fields(sim)``) ------------------------------------------
+    # ---------------------------------------------------------------- the loop
+    def run(self, observers=(), frames: Optional[int] = None, wall0: float = 0.0,
+            first_row: bool = True, rows: bool = True) -> RunEnd:
+        """Advance to frame ``frames`` (default: the scene's), calling ``observers`` (see the
+        module docstring).  ``first_row``: observers see the current state's row before the
+        first frame (False on a resumed run, whose row is written already).  ``wall0``: wall
+        seconds already spent (a resumed run), added to the rows' ``wall_s``.  ``rows=False``:
+        no diagnostics are reduced, observers get ``row = None`` (timing runs)."""
+        end = self.scene.time.frames if frames is None else int(frames)
+        t0 = _time.perf_counter()
+        done = 0
+
+        def each(method, *args):
+            for ob in observers:
+                f = getattr(ob, method, None)
+                if f is not None:
+                    stop = f(self, *args)
+                    if stop is not None:
+                        return stop
+            return None
+
+        def row():
+            return self.diagnostics(wall0 + _time.perf_counter() - t0) if rows else None
+
+        stop = each("start")
+        if stop is None and first_row:
+            stop = each("frame", self.diagnostics(wall0) if rows else None)
+        while stop is None and self.frame < end:
+            stop = each("before_frame")
+            if stop is not None:
+                break
+            self.advance_frame()
+            done += 1
+            each("computed")
+            stop = each("frame", row())
+        result = RunEnd("done" if stop is None else stop.reason, stop, done)
+        each("finish", result)
+        return result
+
+    # ---------------------------------------------------------------- checkpoint support
+    # the host-side part of the state (the device part is ``solver.state_fields()``)
     def clock_state(self) -> dict:
         return {"frame": self.frame, "t": self.t, "last_dt": self.last_dt,
                 "last_substeps": self.last_substeps, "steps": self.steps,

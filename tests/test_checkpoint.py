@@ -11,7 +11,7 @@ import pytest
 
 from taichi_apic import checkpoint as ckpt
 from taichi_apic.cli import main
-from taichi_apic.sinks import DiagnosticsCSV, read_diagnostics
+from taichi_apic.outputs import DiagnosticsCSV, read_diagnostics
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCENE = os.path.join(ROOT, "scenes", "jelly_drop_2d.toml")
@@ -53,8 +53,8 @@ def test_checkpoints_are_written_and_round_trip(reference):
     assert c.frame == 10 and c.meta["format"] == ckpt.FORMAT
     assert c.meta["clock"]["steps"] > 0 and c.meta["rng"]["draws_after_setup"] == 0
     # every particle field of the solver is in it, plus the binning state
-    assert {"x", "v", "C", "m", "mat", "F", "vmax2", "grid_v", "bin_row0", "bin_slab_p"} <= set(c.arrays)
-    assert c.arrays["x"].dtype == np.float32 and c.arrays["mat"].dtype == np.int32
+    assert {"x", "v", "C", "m", "material", "F", "vmax2", "grid_v", "bin_row0", "bin_slab_p"} <= set(c.arrays)
+    assert c.arrays["x"].dtype == np.float32 and c.arrays["material"].dtype == np.int32
     assert "[materials.jelly]" in c.scene_toml
     # no temporary file is left next to the checkpoints
     assert not [f for f in os.listdir(ckpt.ckpt_dir(reference)) if f.startswith(".")]

@@ -1,4 +1,4 @@
-"""Emitters and sinks of the MAC fluid solver: the one-line scene errors, the emission rate
+"""Emitters and sinks (``sources.py``, both solvers; most tests use the MAC fluid): the one-line scene errors, the emission rate
 (particles per second and volume flow), the emitter velocity, exact deletion by sinks with the
 order kept, a bounded count in steady state, nothing compiled or launched without them, and
 resume after an interruption reproducing the run.
@@ -17,7 +17,7 @@ import pytest
 from taichi_apic import effects
 from taichi_apic.scene import schema as S
 from taichi_apic.scene.loader import SceneError, apply_overrides, load_scene, scene_from_dict, scene_to_toml
-from taichi_apic.sinks import read_diagnostics
+from taichi_apic.outputs import read_diagnostics
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FOUNTAIN = os.path.join(ROOT, "scenes", "fountain_2d.toml")
@@ -126,13 +126,112 @@ def test_bad_emitters_and_sinks_give_one_exact_line(extra, want):
     assert error_of("".join(top) + BASE + rest) == f"{SRC}: {want}"
 
 
-def test_mpm_refuses_emitters_and_sinks():
-    mpm = BASE.replace('solver = "fluid"', 'solver = "mpm"')
-    assert error_of(mpm + EMIT) == (f'{SRC}: emitters: emitters are implemented for the fluid solver only, not '
-                                    f'solver = \'mpm\'; allowed: solver = "fluid", or leave [[emitters]] out')
-    assert error_of(mpm + '[[sinks]]\nshape = "box"\nmin = [0.0, 0.9]\nmax = [1.0, 1.0]\n') == (
-        f'{SRC}: sinks: sinks are implemented for the fluid solver only, not solver = \'mpm\'; allowed: '
-        f'solver = "fluid", or leave [[sinks]] out')
+MPM_SOURCES = '''\
+solver = "mpm"
+dim = 2
+gravity = [0.0, 0.0]
+[domain]
+size = [1.0, 1.0]
+resolution = 32
+[materials.snow]
+model = "snow"
+[materials.fresh]
+model = "snow"
+[[bodies]]
+shape = "box"
+material = "snow"
+min = [0.4, 0.4]
+max = [0.6, 0.6]
+[[emitters]]
+shape = "box"
+material = "fresh"
+min = [0.1, 0.1]
+max = [0.2, 0.2]
+velocity = [1.0, 0.0]
+mode = "rate"
+rate = 200
+[[sinks]]
+shape = "box"
+min = [0.8, 0.0]
+max = [1.0, 1.0]
+'''
+
+
+def test_mpm_scene_plans_emit_first_and_sink_last():
+    """Sources are one module for both solvers: an MPM scene with an emitter and a sink plans
+    them around the MLS-MPM step, and the emitted particles start undeformed."""
+    s = load_text(MPM_SOURCES)
+    plan = effects.plan(s)
+    assert plan.stage_names() == ["emit", "p2g", "grid_update", "g2p", "plasticity", "sink"]
+    assert "F = I" in plan.stages[0].does and plan.dynamic
+    assert scene_from_dict(tomllib.loads(scene_to_toml(s)), source=SRC) == s
+
+
+def test_mpm_emitter_adds_undeformed_particles_and_sink_moves_every_field():
+    """The emit stage on MPM particles: floor(rate dt) = 20 new particles, each with the
+    emitter's velocity and material, C = 0, F = I and J_p = 1 (the bulk keeps its deformed
+    state).  The sink's compaction moves every field of a survivor together (F and J_p tagged
+    with the particle's number arrive with its mass tag) and keeps the order."""
+    from taichi_apic.simulation import Simulation
+    sim = Simulation(load_text(MPM_SOURCES), p2g_mode="atomic", fused=False)
+    s = sim.solver
+    n0 = s.count()
+    F = s.F.to_numpy()
+    F[:n0] = 1.1 * np.eye(2)
+    s.F.from_numpy(F)
+    s.Jp.from_numpy(np.full(s.n, 0.9, np.float32))
+    s.sources.emit(0.0, 0.1)
+    n1 = s.count()
+    assert n1 - n0 == 20 and s.diagnostics()["emitted"] == 20
+    new = slice(n0, n1)
+    assert np.all(s.F.to_numpy()[new] == np.eye(2)) and np.all(s.Jp.to_numpy()[new] == 1.0)
+    assert np.all(s.C.to_numpy()[new] == 0.0) and np.all(s.v.to_numpy()[new] == (1.0, 0.0))
+    assert np.all(s.material.to_numpy()[new] == 1)
+    x = s.x.to_numpy()[new]
+    assert np.all((x >= 0.1) & (x < 0.2))
+    assert np.all(s.F.to_numpy()[:n0] == np.float32(1.1) * np.eye(2))      # the bulk untouched
+    # the sink: tag every particle through m, F and J_p; move every 3rd one into the sink
+    n = s.count()
+    tag = np.arange(s.n, dtype=np.float32) + 1
+    x = s.x.to_numpy()
+    inside = np.zeros(s.n, bool)
+    inside[1:n:3] = True
+    x[inside, 0] = 0.9
+    s.x.from_numpy(x)
+    s.m.from_numpy(tag)
+    s.Jp.from_numpy(1.0 / tag)
+    s.F.from_numpy((tag[:, None, None] * np.eye(2)).astype(np.float32))
+    s.sources.sink()
+    keep = ~inside[:n]
+    m = s.count()
+    assert m == int(keep.sum()) and s.diagnostics()["removed"] == int(inside.sum())
+    survivors = tag[:n][keep]
+    assert np.array_equal(s.m.to_numpy()[:m], survivors)                      # in order
+    assert np.array_equal(s.F.to_numpy()[:m, 0, 0], survivors)
+    assert np.array_equal(s.F.to_numpy()[:m, 1, 1], survivors)
+    assert np.array_equal(s.Jp.to_numpy()[:m], np.float32(1.0) / survivors)
+
+
+def test_snow_cannon_keeps_its_count_and_energy_budget():
+    """The shipped MPM source scene (coarse, 0.5 s): the guard's energy budget (what the
+    emitter added is discounted) and finiteness hold every frame, the count is exactly the
+    bank plus what was emitted, every particle stays in the domain, and the snow that left
+    the nozzle has travelled downstream (none of it lingers behind the muzzle)."""
+    from taichi_apic.guard import Guard
+    from taichi_apic.simulation import Simulation
+    sc = apply_overrides(load_scene(os.path.join(ROOT, "scenes", "snow_cannon_2d.toml")), grid=48, frames=12)
+    sim = Simulation(sc)
+    guard = Guard(sim)
+    end = sim.run([guard])
+    assert end.stop is None, end.stop and end.stop.failure.message(sc.source)
+    r = sim.diagnostics()
+    assert r["emitted"] > 0 and r["n_particles"] == sim.solver.n_init + r["emitted"]
+    assert r["not_emitted"] == 0 and r["nonfinite"] == 0
+    p = sim.particles()
+    fresh = p["material"] == sc.material_index("snow")
+    assert fresh.sum() == r["emitted"]
+    assert np.all(p["x"][fresh][:, 0] >= 0.05 - 1e-6)
+    assert np.median(p["x"][fresh][:, 0]) > 0.2
 
 
 # ---------------------------------------------------------------------------------------
@@ -218,7 +317,7 @@ def test_emission_rates(run):
     j = np.searchsorted(t, 0.5 - 1e-9)
     per_s = (emitted[-1] - emitted[j]) / (t[-1] - t[j])
     assert RATE + lo * flow < per_s < RATE + hi * flow, per_s
-    assert s.emission_counts()["not_emitted"] == 0
+    assert s.diagnostics()["not_emitted"] == 0
 
 
 def test_rate_emitter_alone_counts_exactly():
@@ -239,16 +338,16 @@ def test_new_particles_carry_the_emitter_velocity(run):
     nozzle also gives its velocity to the particles already inside it."""
     sim, _, _, _ = run
     s = sim.solver
-    n_before = s.active_count()
-    s.emit(float(sim.t), 0.01)
-    n_after = s.active_count()
+    n_before = s.count()
+    s.sources.emit(float(sim.t), 0.01)
+    n_after = s.count()
     assert n_after > n_before
     v = s.v.to_numpy()[n_before:n_after]
     C = s.C.to_numpy()[n_before:n_after]
     x = s.x.to_numpy()[n_before:n_after]
     assert np.all(v[:, 0] == 0.0) and np.all(v[:, 1] == 1.0)
     assert np.all(C == 0.0)
-    assert np.all(s.mat.to_numpy()[n_before:n_after] == 1)
+    assert np.all(s.material.to_numpy()[n_before:n_after] == 1)
     # inside the emitters' boxes, and the nozzle's old particles move at its velocity
     in_nozzle = np.all((x >= NOZZLE["lo"]) & (x < NOZZLE["hi"]), axis=1)
     in_rate = np.all((x >= (0.6, 0.2)) & (x < (0.8, 0.4)), axis=1)
@@ -278,7 +377,7 @@ def test_sink_keeps_the_count_bounded(run):
 def test_sink_removes_exactly_the_particles_inside_and_keeps_order(run):
     sim, _, _, _ = run
     s = sim.solver
-    n = s.active_count()
+    n = s.count()
     x = s.x.to_numpy()
     tag = np.arange(len(x), dtype=np.float32)
     x[:n, 0] = np.linspace(0.1, 0.9, n)
@@ -290,12 +389,12 @@ def test_sink_removes_exactly_the_particles_inside_and_keeps_order(run):
     m = s.m.to_numpy()
     m[:] = tag                          # tag particles through a field the compaction moves
     s.m.from_numpy(m)
-    removed0 = s.emission_counts()["removed"]
-    s.sink()
+    removed0 = s.diagnostics()["removed"]
+    s.sources.sink()
     keep = ~inside[:n]
-    assert s.active_count() == int(keep.sum())
-    assert s.emission_counts()["removed"] - removed0 == int(inside[:n].sum())
-    assert np.array_equal(s.m.to_numpy()[:s.active_count()], tag[:n][keep])   # survivors, in order
+    assert s.count() == int(keep.sum())
+    assert s.diagnostics()["removed"] - removed0 == int(inside[:n].sum())
+    assert np.array_equal(s.m.to_numpy()[:s.count()], tag[:n][keep])   # survivors, in order
 
 
 def test_emit_and_sink_stages_are_launched_only_when_declared(run):
@@ -311,7 +410,7 @@ def test_emit_and_sink_stages_are_launched_only_when_declared(run):
     assert {"emit", "sink", "p2g", "build_rhs"} <= launched
     scene = apply_overrides(load_scene(os.path.join(ROOT, "scenes", "hydrostatic_tank_2d.toml")), grid=24)
     sim = Simulation(scene, fused=False)
-    assert sim.solver.n_active is None and sim.solver.em == [] and sim.capacity == sim.n_particles
+    assert sim.solver.state.n_active is None and sim.solver.sources is None and sim.capacity == sim.n_particles
     assert "emit" not in sim.plan.stage_names() and "sink" not in sim.plan.stage_names()
     ti.profiler.clear_kernel_profiler_info()
     sim.advance_frame()
@@ -324,18 +423,22 @@ def test_emit_and_sink_stages_are_launched_only_when_declared(run):
     assert row["n_particles"] == sim.n_particles
 
 
-def test_capacity_full_stops_emitting_and_warns_once(capsys):
+def test_capacity_full_stops_emitting_and_warns_once():
+    """The notice comes once, from the frame where emission first found no room (the CLI
+    prints a frame's notices on stderr)."""
     from taichi_apic.simulation import Simulation
     sc = source_scene(frames=10)
     sc = sc.with_changes(emitters=sc.emitters[:1], sinks=(), max_particles=200)
     sim = Simulation(sc)
+    notices = []
     for _ in range(10):                 # the nozzle adds about 21 per frame after its first fill
         sim.advance_frame()
+        notices += sim.notices
     r = sim.diagnostics()
     assert r["n_particles"] == 200 and r["not_emitted"] > 0
     assert r["emitted"] == 200 - sim.solver.n_init
-    err = capsys.readouterr().err
-    assert err.count("max_particles: the capacity of 200 particles is full at t = ") == 1
+    assert len(notices) == 1
+    assert "max_particles: the capacity of 200 particles is full at t = " in notices[0]
 
 
 # ---------------------------------------------------------------------------------------
@@ -363,7 +466,7 @@ def test_emitter_and_sink_in_3d_keep_the_energy_budget():
     for _ in range(4):
         sim.advance_frame()
         d = sim.diagnostics()
-        c = sim.solver.emission_counts()
+        c = sim.solver.diagnostics()
         assert d["nonfinite"] == 0
         assert d["n_particles"] == n0 + c["emitted"] - c["removed"]
         budget.append(d["kinetic_energy"] + d["potential_energy"] - c["emitted_energy"])
@@ -427,7 +530,7 @@ def test_binned_p2g_sorts_and_scatters_only_the_live_particles(run):
     if s.binning is None:
         pytest.skip("float-atomic P2G (not a CPU run)")
     assert s.p2g_mode == "binned" and s.binning.sorts > 10      # re-sorted as particles came and went
-    n = s.active_count()
+    n = s.count()
     assert 0 < n < s.n
     m, x = s.m.to_numpy(), s.x.to_numpy()
     m[n:] = 1.0e6                       # a dead slot scattered would show in the face masses
@@ -437,7 +540,7 @@ def test_binned_p2g_sorts_and_scatters_only_the_live_particles(run):
     s.binning.flag[None] = 1
     s.mark_cells()
     s.clear_grid()
-    dict(s.stage_calls())["p2g"](0.0)
+    dict(s.stages())["p2g"](0.0, 0.0)
     b = s.binning
     assert b.flag[None] == 0 and int(b.slab_p.to_numpy()[-1]) == n
     assert np.all(np.diff(b.row0.to_numpy()[:n]) >= 0)          # live particles sorted by row

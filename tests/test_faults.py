@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from taichi_apic import atomic
 from taichi_apic import checkpoint as ckpt
 from taichi_apic.cli import main
-from taichi_apic.sinks import read_diagnostics
+from taichi_apic.outputs import read_diagnostics
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCENE = os.path.join(ROOT, "scenes", "jelly_drop_2d.toml")
@@ -127,7 +127,7 @@ def test_full_disk_at_a_checkpoint_keeps_the_older_one(reference, tmp_path, monk
 
 def test_full_disk_in_the_middle_of_a_csv_row(tmp_path, monkeypatch):
     """The disk takes half a row, then refuses: the half row is cut off again."""
-    from taichi_apic import sinks
+    from taichi_apic import outputs
     out = str(tmp_path / "run")
     real = os.write
     calls = {"rows": 0}
@@ -138,7 +138,7 @@ def test_full_disk_in_the_middle_of_a_csv_row(tmp_path, monkeypatch):
             real(fd, data[:len(data) // 2])
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return real(fd, data)
-    monkeypatch.setattr(sinks.os, "write", write)
+    monkeypatch.setattr(outputs.os, "write", write)
     rc, err = run(["run", SCENE, "--frames", "6", "--out", out] + RUN)
     monkeypatch.undo()
     assert rc == 4 and calls["rows"] == 1

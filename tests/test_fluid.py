@@ -5,7 +5,6 @@ each scene is built once per module and its tests share it.
 """
 import math
 import os
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ import pytest
 from taichi_apic.scene import schema as S
 from taichi_apic.scene.loader import apply_overrides, load_scene
 from taichi_apic.simulation import Simulation
-from taichi_apic.solvers.fluid import taylor_green_velocity
+from taichi_apic.seeding import taylor_green_velocity
 from taichi_apic.solvers.pressure import FLUID
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -23,8 +22,8 @@ RHO = 1000.0
 
 
 def with_pressure(scene, **kw):
-    """Stand-in for the scene's future [pressure] table (read with getattr by the solver)."""
-    object.__setattr__(scene, "pressure", SimpleNamespace(**kw))
+    """The scene's [pressure] table set to ``kw`` (the rest at its defaults), in place."""
+    object.__setattr__(scene, "pressure", S.Pressure(**kw))
     return scene
 
 
@@ -85,7 +84,7 @@ def test_projection_leaves_divergence_below_tolerance():
     # independent check of the last step from the face velocities in numpy
     assert divergence_numpy(s) == pytest.approx(s.max_divergence, rel=1e-6, abs=1e-12)
     assert steps > 20 and worst > 0.0
-    extra = s.extra_diagnostics()
+    extra = s.own_diagnostics()
     assert set(extra) == {"pressure_iters", "pressure_residual", "pressure_seconds", "max_divergence"}
     assert 0 < extra["pressure_iters"] < 100 and extra["pressure_residual"] <= tol
 
@@ -112,7 +111,7 @@ def test_tank_at_rest_stays_at_rest(tank):
     already 6e-3 m/s at c = 0.26) would exceed it."""
     sim, vmax = tank
     assert vmax < 1e-3, vmax
-    assert [n for n, _ in sim.solver.stage_calls(fused=False)] == sim.plan.stage_names()
+    assert [n for n, _ in sim.solver.stages(fused=False)] == sim.plan.stage_names()
     y = sim.solver.x.to_numpy()[:, 1]
     dx = sim.solver.dx
     assert abs(y.max() - (dx + 0.5)) < 0.5 * dx   # the surface has not moved
@@ -228,9 +227,9 @@ def test_viscous_taylor_green_decays_at_the_viscous_rate():
         scene = box_scene("tg", 32, body, gravity=(0.0, 0.0), viscosity=mu)
         sim = Simulation(scene, precision="f32")
         s = sim.solver
-        assert ("viscosity" in [n for n, _ in s.stage_calls(fused=False)]) == (mu > 0)
+        assert ("viscosity" in [n for n, _ in s.stages(fused=False)]) == (mu > 0)
         assert ("viscosity" in sim.plan.stage_names()) == (mu > 0)
-        s.v.from_numpy(taylor_green_velocity(s.x.to_numpy(), (1.0, 1.0)).astype(np.float32))
+        s.v.from_numpy(taylor_green_velocity(s.x.to_numpy(), 0.0, (1.0, 1.0)).astype(np.float32))
         s.measure_speed()
         if mu > 0:
             nu = mu / RHO
@@ -251,7 +250,7 @@ def test_fluid_scene_plan_matches_solver_stages(name):
     """The plan ``taichi-apic check`` prints names the stages the built solver runs, in order."""
     scene = apply_overrides(load_scene(os.path.join(ROOT, "scenes", f"{name}.toml")), grid=24)
     sim = Simulation(scene)
-    assert sim.plan.stage_names() == [n for n, _ in sim.solver.stage_calls()]
+    assert sim.plan.stage_names() == [n for n, _ in sim.solver.stages()]
     assert sim.plan.stage_names() == ["mark_cells", "clear_grid", "p2g", "grid_update", "project",
                                       "extrapolate", "g2p", "advect"]
 
@@ -309,7 +308,7 @@ def test_binned_and_atomic_p2g_agree_to_round_off():
     for s in (a, b):
         s.mark_cells()
         s.clear_grid()
-        dict(s.stage_calls())["p2g"](0.0)
+        dict(s.stages())["p2g"](0.0, 0.0)
     for ca, cb in zip(a.chan, b.chan):
         for name in ("v", "m"):
             fa, fb = getattr(ca, name).to_numpy(), getattr(cb, name).to_numpy()
@@ -412,10 +411,10 @@ def test_extrapolation_in_the_particle_box_matches_the_full_grid_sweep(boundary)
     s = sim.solver
     for _ in range(3):
         sim.advance_frame()
-    calls = dict(s.stage_calls())
+    calls = dict(s.stages())
     dt = 1e-3
     for name in ("mark_cells", "clear_grid", "p2g", "grid_update", "project"):
-        calls[name](dt)
+        calls[name](sim.t, dt)
     cells = np.floor(s.x.to_numpy() / s.dx).astype(int)
     box = s.box.to_numpy()
     assert np.array_equal(box[0], cells.min(axis=0)) and np.array_equal(box[1], cells.max(axis=0))

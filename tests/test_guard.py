@@ -14,7 +14,7 @@ from taichi_apic.cli import main
 from taichi_apic.guard import Guard
 from taichi_apic.scene.loader import apply_overrides, load_scene
 from taichi_apic.simulation import Simulation
-from taichi_apic.sinks import read_diagnostics
+from taichi_apic.outputs import read_diagnostics
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 JELLY = os.path.join(ROOT, "scenes", "jelly_drop_2d.toml")

@@ -147,7 +147,7 @@ def test_device_estimate_matches_the_fields_a_run_allocates(name, opts, monkeypa
     ``taichi-apic run`` builds), recorded as it is created, against the estimate: within 10 %."""
     from taichi_apic import checkpoint as ckpt
     from taichi_apic.simulation import Simulation
-    from taichi_apic.sinks import FrameRenderer
+    from taichi_apic.outputs import FrameRenderer
     scene = apply_overrides(load_scene(os.path.join(SCENES, name + ".toml")), res=(96, 64), **opts)
     rec = _FieldRecorder(monkeypatch)
     sim = Simulation(scene)

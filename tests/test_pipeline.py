@@ -93,7 +93,7 @@ def test_plan_matches_solver_stages():
             mats = tuple(replace(m, viscosity=1e-3) if m.model == "water" else m for m in sc.materials)
             sc = replace(sc, materials=mats)
         sim = Simulation(sc, p2g_mode="binned" if name == "default.toml" else "atomic", fused=False)
-        solver_stages = [n for n, _ in sim.solver.stage_calls(fused=False) if n != "rebin"]
+        solver_stages = [n for n, _ in sim.solver.stages(fused=False) if n != "rebin"]
         assert sim.plan.stage_names() == solver_stages, (name, sim.plan.stage_names(), solver_stages)
         seen.update(solver_stages)
     assert {"plasticity", "viscosity", "emit", "sink", "project"} <= seen

@@ -45,16 +45,16 @@ class Trips:
         calls = dict(self.sim.calls)
         if self.fluid:
             for name in ("mark_cells", "clear_grid", "p2g"):
-                calls[name](0.0)
+                calls[name](0.0, 0.0)
             self.grid_masses.append(self.grid_mass())
-            calls["grid_update"](0.0)
-            calls["g2p"](0.0)
+            calls["grid_update"](0.0, 0.0)
+            calls["g2p"](0.0, 0.0)
         else:
-            calls["p2g"](0.0)
+            calls["p2g"](0.0, 0.0)
             self.grid_masses.append(self.grid_mass())
             for name, call in self.sim.calls:
                 if name != "p2g":
-                    call(0.0)
+                    call(0.0, 0.0)
 
     def run(self):
         r0 = self.sim.diagnostics()

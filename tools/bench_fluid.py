@@ -37,7 +37,7 @@ def run_steps(sim, n):
     for _ in range(n):
         dt = sim.solver.stable_dt(tm.cfl, tm.wave_cfl, tm.max_dt)
         sim.substep(dt)
-        out.append(dict(sim.solver.extra_diagnostics()))
+        out.append(dict(sim.solver.diagnostics()))
     ti.sync()
     return out
 

@@ -76,8 +76,8 @@ def cpu_threads() -> int:
 class SlabBinning:
     """Counting sort by cell plus slab bounds for the atomic-free P2G of ``solver``.
 
-    The solver provides ``dim, n, x, stencil, layout, real, inv_dx``, its per-particle
-    fields (``particle_fields()``, permuted by the sort) and ``p2g_particle(p, dt)``
+    The solver provides ``dim, n, x, stencil, layout, real, inv_dx``, its particles
+    (``state``, whose fields the sort permutes) and ``p2g_particle(p, dt)``
     (one particle's scatter, with plain adds).  ``count``: a Taichi scalar holding the
     live particle count (live particles first), or None when all ``n`` are live."""
 
@@ -103,7 +103,7 @@ class SlabBinning:
         self.slab_b = ti.field(ti.i32, self.NS + 1)
         self.slab_p = ti.field(ti.i32, self.NS + 1)
         self.flag = ti.field(ti.i32, ())
-        self.fields = s.particle_fields()
+        self.fields = list(s.state.fields().values())
         self.tmps = [clone_field(f) for f in self.fields]
         self.sorts = 0
 

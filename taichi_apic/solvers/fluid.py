@@ -32,29 +32,11 @@ C_p is the APIC affine vector c_ap of component a.  One substep::
                  particles are pushed out of colliders (to SDF >= margin) and clamped
                  into the interior of the wall band
 
-Emitters and sinks (only when the scene declares them: otherwise neither the stages nor
-their fields exist, and the particle loops run over the whole, fixed particle field)::
-
-    emit         (first, at the substep's start time t) every emitter on at t: particles
-                 inside a ``set_velocity`` region take its velocity (C = 0); then one
-                 serial pass over the region's fixed sub-lattice (``ppc = k^dim`` points
-                 per cell, jittered once at set-up, lattice points in solids left out)
-                 appends a particle (emitter velocity, C = 0, mass rho dx^dim / ppc) at
-                 each point whose sub-cell (edge dx / k) holds no particle: 'fill' mode
-                 keeps the region full, 'rate' mode stops after floor(acc + rate dt)
-                 (the fraction carries over; what finds no room is dropped, not owed)
-    sink         (last) particles inside a sink are deleted by a stable in-place
-                 compaction: one parallel pass finds the first one, one serial pass moves
-                 every survivor after it down, so the order is kept and CPU runs stay
-                 bit-reproducible
-
-Fields are allocated to a capacity (``effects.particle_capacity``: ``max_particles``
-or the tank's interior at the densest ppc, 1.25 x) and ``n_active`` (a Taichi scalar)
-counts the live particles at the front; every particle loop runs over those.  Emission
-past the capacity is refused, counted (``not_emitted``) and warned about once.  The
-energy emitters add (new particles' m (|v|^2 / 2 - g.x), the kinetic energy
-``set_velocity`` gives, and a nozzle's pump work rho dx^dim q u_n on each inflow face) is
-summed in ``emitted_energy``, which the guard subtracts.
+Emitters and sinks (``sources.py``, only when the plan has them) add and delete particles
+before and after the step; emitter nozzles (``set_velocity``) are an inflow boundary here:
+their cells count as SOLID in the projection and the faces beside them carry the nozzle's
+velocity, and the pump work of those faces (rho dx^dim q u_n) is added to the sources'
+``emitted_energy``, which the guard subtracts.
 FLIP stays consistent without extra state: u_old is formed from the same P2G the new
 particles take part in.
 
@@ -106,12 +88,11 @@ import math
 
 import taichi as ti
 
-from types import SimpleNamespace
-
 from taichi_apic.boundary import Collider
-from taichi_apic.effects import emitter_rate, particle_capacity
+from taichi_apic.effects import particle_capacity
 from taichi_apic.grid import GridLayout
-from taichi_apic.runtime import real as real_of
+from taichi_apic.particles import ParticleState
+from taichi_apic.solvers.base import Solver
 from taichi_apic.solvers.pressure import AIR, FLUID, SOLID, PressureSolver
 from taichi_apic.stencil import BSpline
 from taichi_apic.transfers import Transfer
@@ -121,24 +102,7 @@ SEPARATE = 4          # static cell type: a solid the fluid may leave ('separate
 UNKNOWN = 1 << 20     # extrapolation layer of a face that holds no velocity yet
 NO_BOX = 1 << 28      # bounds of an empty particle box (lo = NO_BOX, hi = -NO_BOX)
 _PBLOCK = 4096        # particles per block of mark_cells' box reduction
-MIN_WALL = {1: 1, 2: 1, 3: 2}   # wall cells the stencil needs, per B-spline order
-VOLUME_CORRECTION = 20.0  # default rate (1/s) of the particle-volume drift correction
 PACKING_SLACK = 0.25      # over-packing below this fraction is left alone (sampling noise)
-
-
-class PressureSettings:
-    """Pressure-solver settings: ``scene.pressure`` if the scene has one, else defaults."""
-
-    def __init__(self, scene):
-        p = getattr(scene, "pressure", None)
-        self.kind = getattr(p, "kind", None) or "mgpcg"
-        tol = getattr(p, "tol", None)
-        self.tol = 1e-5 if tol is None else float(tol)
-        it = getattr(p, "max_iters", None)
-        self.max_iters = 500 if it is None else int(it)
-        self.jacobi_iters = getattr(p, "jacobi_iters", None)
-        g = getattr(p, "volume_correction", None)
-        self.volume_correction = VOLUME_CORRECTION if g is None else float(g)
 
 
 class FaceChannel:
@@ -154,105 +118,49 @@ class FaceChannel:
         self.tmp = ti.field(real, group.shape) if viscous else None
 
 
-def taylor_green_velocity(x, size, k=1):
-    """Inviscid Taylor-Green vortex in a box [0, L]^2 (numpy, 2D; unit peak speed):
-    u = sin(k pi x/L) cos(k pi y/L), v = -cos(k pi x/L) sin(k pi y/L).  Normal
-    velocity vanishes on the walls, so it is an exact steady state of the closed box."""
-    import numpy as np
-    x = np.asarray(x, float)
-    L = np.asarray(size, float)[:2]
-    a = k * math.pi * x[:, 0] / L[0]
-    b = k * math.pi * x[:, 1] / L[1]
-    u = np.zeros_like(x)
-    u[:, 0] = np.sin(a) * np.cos(b)
-    u[:, 1] = -np.cos(a) * np.sin(b)
-    return u
-
-
-@ti.func
-def hash_u32(x):
-    """A 32-bit integer mix (Wang / Jenkins style): well spread bits from consecutive keys."""
-    x ^= x >> ti.u32(16)
-    x *= ti.u32(0x7FEB352D)
-    x ^= x >> ti.u32(15)
-    x *= ti.u32(0x846CA68B)
-    x ^= x >> ti.u32(16)
-    return x
-
-
 @ti.data_oriented
-class FluidSolver:
-    def __init__(self, scene, plan, seeded, precision="f32", p2g_mode="atomic"):
-        self.scene = scene
-        self.plan = plan
-        self.dim = dim = scene.dim
-        self.real = real = real_of(precision)
-        self.precision = precision
-        self.cells = tuple(scene.domain.cells)
-        self.dx = scene.domain.dx
-        self.inv_dx = 1.0 / self.dx
-        self.size = tuple(scene.domain.size)
+class FluidSolver(Solver):
+    kind = "fluid"
+
+    def __init__(self, plan, seeded, precision="f32", p2g_mode="atomic"):
+        self.setup_common(plan, precision)
+        dim, real = self.dim, self.real
         self.n_init = n0 = len(seeded.x)
-        self.emitters = tuple(getattr(scene, "emitters", ()) or ())
-        # sink regions in the form in_region reads (lo / hi for boxes)
-        self.sinks = tuple(SimpleNamespace(shape=k.shape, lo=tuple(k.min or ()), hi=tuple(k.max or ()),
-                                           center=tuple(k.center or ()), radius=float(k.radius or 0.0))
-                           for k in (getattr(scene, "sinks", ()) or ()))
-        # a variable particle count only where the scene declares emitters or sinks
-        self.dynamic = bool(self.emitters or self.sinks)
-        self.n = n = particle_capacity(scene, n0)       # allocated particles (the capacity)
+        n = particle_capacity(plan, n0)       # allocated particles (the capacity)
         if n0 > n:
             from taichi_apic.scene.loader import SceneError
-            raise SceneError(scene.source, "max_particles", f"{n} is below the {n0} particles the bodies start with",
+            raise SceneError(plan.source, "max_particles", f"{n} is below the {n0} particles the bodies start with",
                              f"max_particles >= {n0} (or leave it out for the default capacity)")
         self.p2g_mode = p2g_mode
 
         # -- material: one density (water only, checked by the loader) ------------
-        used = sorted(set(int(k) for k in seeded.material)
-                      | {scene.material_index(e.material) for e in self.emitters})
-        self.mat_ids = used
-        mats = [scene.materials[k] for k in used]
+        self.mat_ids = list(plan.used)
+        mats = [plan.materials[k] for k in self.mat_ids]
         self.rho = float(mats[0].density)
-        mu = max(float(getattr(m, "viscosity", 0.0)) for m in mats)
+        mu = max(float(m.viscosity) for m in mats)
         self.viscous = bool(plan.viscous) and mu > 0.0
         self.nu = mu / self.rho if self.viscous else 0.0      # kinematic viscosity (m^2/s)
 
         # -- particle state ---------------------------------------------------------
-        self.x = ti.Vector.field(dim, real, n)
-        self.v = ti.Vector.field(dim, real, n)
-        self.C = ti.Matrix.field(dim, dim, real, n)
-        self.m = ti.field(real, n)
-        self.mat = ti.field(ti.i32, n)
+        self.own_state(ParticleState(dim, real, n, dynamic=plan.dynamic))
         self.vmax2 = ti.field(real, ())
-        self.n_active = ti.field(ti.i32, ()) if self.dynamic else None
-        # emitted, removed by sinks, refused for lack of capacity (cumulative since frame 0)
-        self.tally = ti.field(ti.i32, 3) if self.dynamic else None
-        self.emitted_energy = ti.field(ti.f64, ()) if self.dynamic else None   # J, cumulative
-        self.first_out = ti.field(ti.i32, ()) if self.sinks else None
-        self.clock = lambda: 0.0        # the simulation's time (Simulation binds it)
-        self.nozzles_on = True          # host mirror of em_on (any), so emit runs once after the last stop
-        self.capacity_warned = False
 
         # -- grid, stencil, transfer --------------------------------------------------
-        self.scheme = scene.transfer.scheme
-        self.order = order = int(scene.transfer.order)
+        self.scheme = plan.scheme
+        self.order = order = int(plan.order)
         self.stencil = BSpline(order, dim, real)
         self.layout = GridLayout("mac", dim, self.cells, self.dx, real,
                                  need_old=self.scheme == "flip")
         self.transfer = Transfer(self.scheme, self.layout, self.stencil,
-                                 scene.transfer.flip_alpha, atomic=p2g_mode != "binned")
+                                 plan.flip_alpha, atomic=p2g_mode != "binned")
         # the same transfer code as a plain interpolator (RK2 advection): PIC's G2P velocity
         self.sampler = Transfer("pic", self.layout, self.stencil, atomic=True)
         self.flip = self.transfer.flip
         self.chan = [FaceChannel(g, real, self.viscous) for g in self.layout.groups]
 
         # -- forces and boundaries ------------------------------------------------------
-        self.gravity = tuple(float(g) for g in scene.gravity)
-        self.has_gravity = plan.has_gravity
         self.g_norm = math.sqrt(sum(g * g for g in self.gravity))
-        self.boundary = scene.domain.boundary
-        self.wall = max(int(scene.domain.wall_cells), MIN_WALL[order])
-        self.colliders = [Collider(c, dim, real) for c in scene.colliders]
+        self.colliders = [Collider(c, dim, real) for c in plan.colliders]
         kinds = [self.boundary] + [c.kind for c in self.colliders]
         self.has_noslip = "sticky" in kinds
         self.has_separate = "separate" in kinds
@@ -268,11 +176,9 @@ class FluidSolver:
         # mark_cells; extrapolation only visits faces within layers + 1 faces of this box
         self.box = ti.field(ti.i32, (2, dim))
         self.box_part = ti.field(ti.i32, (2, dim, (n + _PBLOCK - 1) // _PBLOCK))
-        self.src_box = None     # nozzles' cells: (lo, hi) per axis, fixed at set-up
 
         # -- cells and pressure ---------------------------------------------------------
-        ps = PressureSettings(scene)
-        self.pressure_settings = ps
+        ps = plan.pressure
         self.pressure = PressureSolver(dim, self.cells, kind=ps.kind, tol=ps.tol,
                                        max_iters=ps.max_iters, precision=precision,
                                        jacobi_iters=ps.jacobi_iters)
@@ -287,131 +193,38 @@ class FluidSolver:
 
         # binned (atomic-free) P2G on CPU: particles sorted by cell, slabs of one colour
         # scattered in parallel with plain adds (solvers/binning.py); float atomics otherwise
-        self.binning = None
         self.binned = False
         if p2g_mode == "binned":
             from taichi_apic.solvers.binning import SlabBinning
             if SlabBinning.fits(self):
-                self.binning = SlabBinning(self, count=self.n_active)
+                self.binning = SlabBinning(self, count=self.state.n_active)
                 self.binned = True
             else:
                 self.p2g_mode = "atomic"
                 self.transfer.atomic = True
 
         self.init_solids()
-        self.em = self.build_emitters() if self.emitters else []
-        self.has_sources = any(e.set_velocity for e in self.em)
-        if self.em:
-            self.count_slots()
+        # emitters and sinks (sources.py); nozzles are an inflow boundary of the projection
+        self.has_sources = False
+        self.src_box = None     # nozzles' cells: (lo, hi) per axis, fixed at set-up
+        if plan.dynamic:
+            from taichi_apic.sources import ParticleSources
+            solid = self.static_type.to_numpy() != AIR
+            self.sources = ParticleSources(plan, self.state, solid, self.x_lo, self.x_hi, self.binning)
+            self.has_sources = self.sources.has_nozzles
+            if self.has_sources:
+                self.src_cell, self.src_box = self.sources.inflow(solid)
+                self.em_on = self.sources.em_on
+                self.em_v = self.sources.em_v
+                self.emitted_energy = self.sources.emitted_energy
         self.load(seeded)
 
     # ------------------------------------------------------------------ set-up
     def load(self, s):
-        import numpy as np
-        f = np.float64 if self.precision == "f64" else np.float32
-        lo, hi = self.x_lo, np.asarray(self.x_hi)
-        n0, n = len(s.x), self.n
-
-        def pad(a, dtype):
-            a = np.asarray(a).astype(dtype)
-            if n == n0:
-                return a
-            out = np.zeros((n,) + a.shape[1:], dtype)
-            out[:n0] = a
-            return out
-        self.x.from_numpy(pad(np.clip(np.asarray(s.x, float), lo, hi), f))
-        self.v.from_numpy(pad(s.v, f))
-        self.m.from_numpy(pad(s.mass, f))
-        self.mat.from_numpy(pad(s.material, np.int32))
-        self.C.fill(0)
-        if self.dynamic:
-            self.n_active[None] = n0
-            self.tally.fill(0)
-            self.emitted_energy[None] = 0
-            if self.em:
-                self.emit_acc.fill(0)
-        if self.binning is not None:
-            self.binning.sort()
-        self.measure_speed()
-
-    def build_emitters(self):
-        """Each emitter's fixed sub-lattice (NumPy, like a body's seeding): ppc = k^dim points
-        per cell jittered inside their sub-cells, kept where the cell is not solid and inside
-        the particles' interior; 'rate' emitters take them in a shuffled (seeded) order so a
-        partial fill spreads over the region.  Returns one record per emitter for the kernels."""
-        import numpy as np
-        from taichi_apic.scene.loader import SceneError
-        from taichi_apic.scene.schema import Body
-        from taichi_apic.seeding import seed_body
-        dim, dx = self.dim, self.dx
-        static = self.static_type.to_numpy()
-        hi = np.asarray(self.x_hi)
-        pts_all, em = [], []
-        k0 = 0
-        for i, e in enumerate(self.emitters):
-            rng = np.random.default_rng(e.seed + 7919 * i + 104729)
-            body = Body(shape=e.shape, material=e.material, min=e.min, max=e.max, center=e.center,
-                        radius=e.radius, ppc=e.ppc, sampling="jitter")
-            pts, _vol = seed_body(body, dim, dx, rng)
-            cell = np.clip(np.floor(pts / dx).astype(int), 0, np.asarray(self.cells) - 1)
-            ok = (static[tuple(cell.T)] == AIR) & np.all(pts >= self.x_lo, axis=1) & np.all(pts <= hi, axis=1)
-            pts = pts[ok]
-            if len(pts) == 0:
-                raise SceneError(self.scene.source, f"emitters[{i}]",
-                                 "the region lies in the walls or colliders: no lattice point is free",
-                                 f"a region reaching inside the {self.wall}-cell wall band and off the colliders")
-            if e.mode == "rate":
-                pts = pts[rng.permutation(len(pts))]      # a partial fill spreads over the region
-            else:                                         # upstream points first (stable)
-                pts = pts[np.argsort(pts @ np.asarray(e.velocity, float), kind="stable")]
-            k = int(round(e.ppc ** (1.0 / dim)))
-            sub = np.floor(pts * (k / dx)).astype(int)
-            origin = sub.min(axis=0) - 1
-            shape = sub.max(axis=0) - origin + 2
-            cl = np.floor(pts / dx).astype(int)
-            corigin = cl.min(axis=0) - 1
-            cshape = cl.max(axis=0) - corigin + 2
-            pts_all.append(pts)
-            rate = emitter_rate(e, dx, dim)
-            em.append(SimpleNamespace(
-                index=i, k0=k0, k1=k0 + len(pts), inv_h=k / dx, origin=tuple(int(c) for c in origin),
-                occ=ti.field(ti.i32, tuple(int(c) for c in shape)),
-                corigin=tuple(int(c) for c in corigin),
-                tgt=ti.field(ti.i32, tuple(int(c) for c in cshape)), velocity=tuple(float(c) for c in e.velocity),
-                rate=rate, fill=rate is None, start=float(e.start), has_stop=e.stop is not None,
-                stop=float(e.stop) if e.stop is not None else 0.0, set_velocity=bool(e.set_velocity),
-                shape=e.shape, lo=tuple(e.min or ()), hi=tuple(e.max or ()), center=tuple(e.center or ()),
-                radius=float(e.radius or 0.0), mass=self.rho * dx ** dim / e.ppc,
-                mat=self.scene.material_index(e.material), slots=len(pts)))
-            k0 += len(pts)
-        f = np.float64 if self.precision == "f64" else np.float32
-        self.slot_x = ti.Vector.field(dim, self.real, k0)
-        self.slot_x.from_numpy(np.concatenate(pts_all).astype(f))
-        self.emit_acc = ti.field(ti.f64, len(em))     # 'rate' mode: the fraction of a particle owed
-        # nozzles ('set_velocity'): the non-solid cells whose centre lies in the region are an
-        # inflow boundary while the emitter is on (src_cell: emitter index or -1; em_on per emitter)
-        src = np.full(self.cells, -1, np.int32)
-        centres = np.stack(np.meshgrid(*[(np.arange(c) + 0.5) * dx for c in self.cells], indexing="ij"), -1)
-        for e in em:
-            if e.set_velocity:
-                if e.shape == "box":
-                    inside = np.all((centres >= np.asarray(e.lo)) & (centres < np.asarray(e.hi)), axis=-1)
-                else:
-                    inside = np.sum((centres - np.asarray(e.center)) ** 2, axis=-1) < e.radius ** 2
-                src[inside & (static == AIR) & (src < 0)] = e.index
-        self.src_cell = ti.field(ti.i32, self.cells)
-        self.src_cell.from_numpy(src)
-        if (src >= 0).any():
-            idx = np.argwhere(src >= 0)
-            self.src_box = (tuple(int(c) for c in idx.min(axis=0)), tuple(int(c) for c in idx.max(axis=0)))
-        self.em_on = ti.field(ti.i32, len(em))
-        self.em_count = ti.field(ti.i32, len(em))      # particles in the emitter's lattice cells
-        self.em_v = ti.Vector.field(dim, self.real, len(em))
-        self.em_v.from_numpy(np.array([e.velocity for e in em], dtype=f).reshape(len(em), dim))
-        return em
-
-    def emitter_on(self, t: float) -> bool:
-        return any(e.start <= t and (not e.has_stop or t < e.stop) for e in self.em)
+        self.state.load(s, self.x_lo, self.x_hi)
+        if self.sources is not None:
+            self.sources.reset()
+        self.after_load()
 
     @ti.kernel
     def measure_speed(self):
@@ -442,24 +255,7 @@ class FluidSolver:
     # ------------------------------------------------------------------ helpers
     @ti.func
     def live(self):
-        """The number of live particles: the whole field, or n_active with emitters / sinks."""
-        n = self.n
-        if ti.static(self.dynamic):
-            n = self.n_active[None]
-        return n
-
-    @ti.func
-    def in_region(self, x, r: ti.template()):
-        """Is x inside region r (a box [lo, hi) or a sphere |x - c| < radius)?"""
-        inside = True
-        if ti.static(r.shape == "box"):
-            for d in ti.static(range(self.dim)):
-                if x[d] < self.real(r.lo[d]) or x[d] >= self.real(r.hi[d]):
-                    inside = False
-        else:
-            c = ti.Vector([self.real(a) for a in ti.static(r.center)])
-            inside = (x - c).norm_sqr() < self.real(r.radius * r.radius)
-        return inside
+        return self.state.live()
 
     @ti.func
     def source_at(self, J):
@@ -471,55 +267,6 @@ class FluidSolver:
                 if self.em_on[e] != 0:
                     k = e
         return k
-
-    @ti.func
-    def in_sinks(self, x):
-        hit = False
-        for r in ti.static(self.sinks):
-            if self.in_region(x, r):
-                hit = True
-        return hit
-
-    @ti.func
-    def emitter_active(self, t, e: ti.template()):
-        on = t >= e.start
-        if ti.static(e.has_stop):
-            on = on and t < e.stop
-        return on
-
-    @ti.func
-    def sub_cell(self, x, e: ti.template()):
-        """x's sub-cell (edge dx / k) relative to emitter e's occupancy grid."""
-        return ti.floor(x * self.real(e.inv_h)).cast(ti.i32) - ti.Vector([o for o in ti.static(e.origin)], ti.i32)
-
-    @ti.func
-    def jitter(self, s, k, e: ti.template()):
-        """A fresh point in sub-cell s of emitter e: (s + origin + u) h with u uniform in [0, 1)^dim
-        from an integer hash of (lattice point k, particles emitted so far), so every refill
-        lands elsewhere in its sub-cell (no streaks) and a run repeats exactly (the tally is
-        checkpointed).  Boxes keep the point inside the region."""
-        key = ti.cast(k, ti.u32) * ti.u32(0x9E3779B1) ^ hash_u32(ti.cast(self.tally[0], ti.u32) + ti.u32(e.index))
-        x = ti.Vector.zero(self.real, self.dim)
-        for d in ti.static(range(self.dim)):
-            r = hash_u32(key + ti.u32(0x632BE5AB * (d + 1) % 4294967296))
-            u = ti.cast(r >> ti.u32(8), self.real) * self.real(1.0 / 16777216.0)
-            x[d] = (ti.cast(s[d] + e.origin[d], self.real) + u) * self.real(1.0 / e.inv_h)
-            if ti.static(e.shape == "box"):
-                x[d] = ti.min(ti.max(x[d], self.real(e.lo[d])), self.real(e.hi[d]) * self.real(1.0 - 1e-7))
-        return x
-
-    @ti.func
-    def emitter_cell(self, x, e: ti.template()):
-        """x's grid cell relative to emitter e's cell-count grid."""
-        return ti.floor(x * self.real(self.inv_dx)).cast(ti.i32) - ti.Vector([o for o in ti.static(e.corigin)], ti.i32)
-
-    @ti.func
-    def move_particle(self, p, j):
-        self.x[j] = self.x[p]
-        self.v[j] = self.v[p]
-        self.C[j] = self.C[p]
-        self.m[j] = self.m[p]
-        self.mat[j] = self.mat[p]
 
     @ti.func
     def solid_code(self, kind: ti.template()):
@@ -959,117 +706,7 @@ class FluidSolver:
             if ti.static(self.binned):
                 self.binning.check_drift(p, x1)
 
-    @ti.func
-    def emit_body(self, t, dt):
-        """Nozzles hold their velocity; every emitter on at t appends particles (v_e, C = 0) at
-        its lattice points whose sub-cell is empty, while the point's cell holds fewer particles
-        than the lattice gives it ('rate': at most floor(acc + rate dt)).  The appends run on one
-        thread in a fixed order, so runs are deterministic."""
-        g = ti.Vector([ti.f64(c) for c in ti.static(self.gravity)])
-        for e in ti.static(self.em):
-            for I in ti.grouped(e.occ):
-                e.occ[I] = 0
-        for _ in range(1):
-            for e in ti.static(self.em):
-                on = 0
-                if self.emitter_active(t, e):
-                    on = 1
-                self.em_on[e.index] = on
-                self.em_count[e.index] = 0
-        for p in range(self.n_active[None]):
-            x = self.x[p]
-            for e in ti.static(self.em):
-                s = self.sub_cell(x, e)
-                if self.inside(s, e.occ.shape):
-                    e.occ[s] = 1
-                c = self.emitter_cell(x, e)
-                if self.inside(c, e.tgt.shape):
-                    if e.tgt[c] > 0:
-                        ti.atomic_add(self.em_count[e.index], 1)
-                if ti.static(e.set_velocity):
-                    if self.emitter_active(t, e) and self.in_region(x, e):
-                        ve = ti.Vector([self.real(q) for q in ti.static(e.velocity)])
-                        dE = 0.5 * ti.cast(self.m[p], ti.f64) * (ve.cast(ti.f64).norm_sqr()
-                                                                 - self.v[p].cast(ti.f64).norm_sqr())
-                        ti.atomic_add(self.emitted_energy[None], dE)
-                        self.v[p] = ve
-                        self.C[p] = ti.Matrix.zero(self.real, self.dim, self.dim)
-        for _ in range(1):              # one thread: the appends keep a fixed order
-            for e in ti.static(self.em):
-                if self.emitter_active(t, e):
-                    # 'fill': what left the region's cells since the last step (their lattice points
-                    # minus the particles in them); 'rate': floor(acc + rate dt), capped the same way
-                    budget = e.slots - self.em_count[e.index]
-                    frac = ti.cast(0.0, ti.f64)
-                    if ti.static(not e.fill):
-                        acc = self.emit_acc[e.index] + ti.f64(e.rate) * dt
-                        budget = ti.min(budget, ti.cast(ti.floor(acc), ti.i32))
-                        frac = acc - ti.floor(acc)
-                    ve = ti.Vector([self.real(q) for q in ti.static(e.velocity)])
-                    mass = self.real(e.mass)
-                    for k in range(e.k0, e.k1):
-                        if budget > 0:
-                            s = self.sub_cell(self.slot_x[k], e)
-                            if e.occ[s] == 0:
-                                xs = self.jitter(s, k, e)
-                                n = self.n_active[None]
-                                if n < self.n:
-                                    self.x[n] = xs
-                                    self.v[n] = ve
-                                    self.C[n] = ti.Matrix.zero(self.real, self.dim, self.dim)
-                                    self.m[n] = mass
-                                    self.mat[n] = e.mat
-                                    self.n_active[None] = n + 1
-                                    if ti.static(self.binned):
-                                        self.binning.request_sort()
-                                    e.occ[s] = 1
-                                    budget -= 1
-                                    self.tally[0] += 1
-                                    self.emitted_energy[None] += ti.f64(e.mass) * (
-                                        0.5 * ve.cast(ti.f64).norm_sqr() - g.dot(xs.cast(ti.f64)))
-                                else:
-                                    self.tally[2] += 1
-                    if ti.static(not e.fill):
-                        self.emit_acc[e.index] = frac
-
-    @ti.kernel
-    def count_slots(self):
-        """Each emitter cell's target: the lattice points in it (set-up, same formula as emit)."""
-        for e in ti.static(self.em):
-            for k in range(e.k0, e.k1):
-                c = self.emitter_cell(self.slot_x[k], e)
-                ti.atomic_add(e.tgt[c], 1)
-
-    @ti.func
-    def sink_body(self):
-        """Delete particles inside sinks: find the first (parallel), then move every survivor
-        after it down in one serial pass (stable: the order is kept)."""
-        self.first_out[None] = self.n_active[None]
-        for p in range(self.n_active[None]):
-            if self.in_sinks(self.x[p]):
-                ti.atomic_min(self.first_out[None], p)
-        for _ in range(1):
-            n = self.n_active[None]
-            j = self.first_out[None]
-            for p in range(self.first_out[None], n):
-                if not self.in_sinks(self.x[p]):
-                    self.move_particle(p, j)
-                    j += 1
-            self.tally[1] += n - j
-            self.n_active[None] = j
-            if ti.static(self.binned):
-                if j < n:
-                    self.binning.request_sort()
-
     # ------------------------------------------------------------------ stage kernels
-    @ti.kernel
-    def emit(self, t: ti.f64, dt: ti.f64):
-        self.emit_body(t, dt)
-
-    @ti.kernel
-    def sink(self):
-        self.sink_body()
-
     @ti.kernel
     def mark_cells(self):
         self.mark_cells_body()
@@ -1157,38 +794,36 @@ class FluidSolver:
         self.measure_divergence()
 
     # ------------------------------------------------------------------ step
-    def stage_calls(self, fused=True):
-        """(name, callable(dt)) in pipeline order; names match ``effects.plan``.
+    # One stage kernel (or a few) per plan stage: a fluid step launches some 30 pressure-
+    # solver kernels anyway, so fusing the 8 stage kernels into two launches saved about
+    # 1 % of a 256 x 128 step, while the two big kernels took three times as long to
+    # compile (21 s against 6 s cold); ``fusable`` is empty.
+    def stage_mark_cells(self, t, dt):
+        self.mark_cells()
 
-        ``fused`` is accepted for the Simulation's sake and ignored: a fluid step
-        launches some 30 pressure-solver kernels anyway, so fusing the 8 stage kernels
-        into two launches saved about 1 % of a 256 x 128 step, while the two big
-        kernels took three times as long to compile (21 s against 6 s cold)."""
-        calls = []
-        if self.em:
-            calls.append(("emit", self.emit_stage))
-        calls += [("mark_cells", lambda dt: self.mark_cells()),
-                 ("clear_grid", lambda dt: self.clear_grid()),
-                 ("p2g", lambda dt: self.p2g_stage()),
-                 ("grid_update", self.grid_update)]
-        if self.viscous:
-            calls.append(("viscosity", self.viscosity))
-        calls += [("project", self.project),
-                  ("extrapolate", lambda dt: self.extrapolate()),
-                  ("g2p", lambda dt: self.g2p()),
-                  ("advect", self.advect)]
-        if self.sinks:
-            calls.append(("sink", lambda dt: self.sink()))
-        return calls
+    def stage_clear_grid(self, t, dt):
+        self.clear_grid()
 
-    def emit_stage(self, dt):
-        """Launch ``emit`` while some emitter is on, and once more after the last one stopped
-        (to switch the nozzles' inflow boundary off); the substep starts at the sim's t."""
-        t = float(self.clock())
-        on = self.emitter_on(t)
-        if on or self.nozzles_on:
-            self.emit(t, dt)
-        self.nozzles_on = on
+    def stage_p2g(self, t, dt):
+        self.p2g_stage()
+
+    def stage_grid_update(self, t, dt):
+        self.grid_update(dt)
+
+    def stage_viscosity(self, t, dt):
+        self.viscosity(dt)
+
+    def stage_project(self, t, dt):
+        self.project(dt)
+
+    def stage_extrapolate(self, t, dt):
+        self.extrapolate()
+
+    def stage_g2p(self, t, dt):
+        self.g2p()
+
+    def stage_advect(self, t, dt):
+        self.advect(dt)
 
     def max_speed(self) -> float:
         return float(self.vmax2[None]) ** 0.5
@@ -1226,78 +861,35 @@ class FluidSolver:
             return q * float("nan")
         return q * (self.rho * self.dx / self.last_dt)
 
-    def extra_diagnostics(self) -> dict:
+    def own_diagnostics(self) -> dict:
         s = self.last_solve
-        out = {"pressure_iters": int(s.iterations) if s else 0,
-               "pressure_residual": float(s.residual) if s else 0.0,
-               "pressure_seconds": float(s.seconds) if s else 0.0,
-               "max_divergence": self.max_divergence}
-        return out
+        return {"pressure_iters": int(s.iterations) if s else 0,
+                "pressure_residual": float(s.residual) if s else 0.0,
+                "pressure_seconds": float(s.seconds) if s else 0.0,
+                "max_divergence": self.max_divergence}
 
-    def active_count(self) -> int:
-        """Live particles (all of them without emitters and sinks)."""
-        return int(self.n_active[None]) if self.dynamic else self.n
-
-    def emission_counts(self) -> dict:
-        """n_particles, and since frame 0: emitted, removed (by sinks), not_emitted (no room),
-        emitted_energy (J, what emitters added: the guard discounts it)."""
-        if not self.dynamic:
-            return {"n_particles": self.n, "emitted": 0, "removed": 0, "not_emitted": 0, "emitted_energy": 0.0}
-        t = self.tally.to_numpy()
-        return {"n_particles": int(self.n_active[None]), "emitted": int(t[0]), "removed": int(t[1]),
-                "not_emitted": int(t[2]), "emitted_energy": float(self.emitted_energy[None])}
-
-    def capacity_warning(self):
-        """One line, the first time emission found no room (None otherwise, and after that)."""
-        if not self.em or self.capacity_warned:
-            return None
-        refused = int(self.tally[2])
-        if refused == 0:
-            return None
-        self.capacity_warned = True
-        return (f"{self.scene.source}: max_particles: the capacity of {self.n} particles is full at "
-                f"t = {float(self.clock()):.4g} s, so emitters stop emitting ({refused} not emitted so far, "
-                f"counted in the not_emitted column); allowed: a larger max_particles, or a sink")
-
-    def particle_fields(self):
-        """Every per-particle field (what the binned P2G's sort permutes)."""
-        return [self.x, self.v, self.C, self.m, self.mat]
-
-    def checkpoint_fields(self):
-        """name -> field: all state a substep carries over (what checkpoints store and restore).
-
-        Particles in their current (sorted) order, the max speed the next dt comes from, the
-        face velocities (for inspection: clear_grid zeroes them before P2G), emitter and sink
-        state, and for the binned P2G the binning state (rows particles were sorted into,
-        slab bounds, the re-sort flag), so a restored run scatters in the same order."""
-        out = {k: getattr(self, k) for k in ("x", "v", "C", "m", "mat")}
-        out["vmax2"] = self.vmax2
+    def own_fields(self) -> dict:
+        """The max speed the next dt comes from, and the face velocities (for inspection:
+        clear_grid zeroes them before P2G)."""
+        out = {"vmax2": self.vmax2}
         for i, g in enumerate(self.layout.groups):
             out[f"grid{i}_v"] = g.v
-        out.update(self.extra_state_fields())
-        if self.binning is not None:
-            out.update(self.binning.state_fields())
         return out
 
-    def extra_state_fields(self) -> dict:
-        """Device state of emitters and sinks for checkpoints (empty without them)."""
-        if not self.dynamic:
-            return {}
-        out = {"n_active": self.n_active, "tally": self.tally, "emitted_energy": self.emitted_energy}
-        if self.em:
-            out["emit_acc"] = self.emit_acc
-        return out
-
-    def copy_state_from(self, other):
-        """Take particle state from another solver of the same scene (e.g. after a scheme change)."""
-        for name in ("x", "v", "C", "m", "mat"):
-            getattr(self, name).copy_from(getattr(other, name))
-        for name, f in self.extra_state_fields().items():
-            f.copy_from(other.extra_state_fields()[name])
-        if self.binning is not None:
-            self.binning.sort()
-        self.measure_speed()
-
-    def particle_arrays(self):
-        n = self.active_count()
-        return {"x": self.x.to_numpy()[:n], "v": self.v.to_numpy()[:n], "material": self.mat.to_numpy()[:n]}
+    @ti.kernel
+    def pull(self, dt_: ti.f64, c: ti.types.vector(3, ti.f64), strength: ti.f64, radius: ti.f64):
+        """The playground's pull on the faces: component a of a face within ``radius`` of c
+        accelerates toward c (a damped spring, per component).  It runs before the projection,
+        which keeps the pulled flow divergence-free."""
+        dt = ti.cast(dt_, self.real)
+        k = ti.cast(strength, self.real)
+        target = ti.Vector([ti.cast(c[d], self.real) for d in ti.static(range(self.dim))])
+        for f in ti.static(self.chan):
+            a = ti.static(f.a)
+            off = ti.Vector([0.0 if d == a else 0.5 for d in ti.static(range(self.dim))])
+            for I in ti.grouped(f.v):
+                if f.m[I] > 0:
+                    r = target - (I.cast(self.real) + off) * self.real(self.dx)
+                    if r.norm() < radius:
+                        u = f.v[I]
+                        f.v[I] = u + dt * (k * r[a] - 2.0 * ti.sqrt(k) * u)

@@ -7,6 +7,8 @@ One substep, each stage one kernel with explicit inputs::
     g2p          v_p, C_p from the transfer;  F_p <- (I + dt grad v) F_p  (J_p for water);  x_p += dt v_p
     plasticity   snow only: clamp the singular values of F_p
 
+The solver is built from the plan (``effects.plan``) and implements the contract of
+``solvers/base.py``; emitters and sinks (``sources.py``) run before and after the step.
 Each stage body is a ``ti.func``; the stage kernels call one body each (for
 profiling and per-stage timing) and ``substep`` calls them all in one launch
 (the default: on a 2-core VM a launch costs more than a short stage).  The
@@ -28,79 +30,70 @@ Taichi's compare-and-swap float atomics.
 import taichi as ti
 
 from taichi_apic import materials as materials_mod
-from taichi_apic.boundary import Collider, apply_bc
+from taichi_apic.boundary import Collider
+from taichi_apic.effects import particle_capacity
 from taichi_apic.grid import GridLayout
-from taichi_apic.runtime import real as real_of
+from taichi_apic.particles import ParticleState
+from taichi_apic.solvers.base import Solver
 from taichi_apic.stencil import BSpline
 from taichi_apic.transfers import Transfer
 
 
 @ti.data_oriented
-class MPMSolver:
-    def __init__(self, scene, plan, seeded, precision="f32", p2g_mode="atomic"):
-        self.scene = scene
-        self.plan = plan
-        self.dim = dim = scene.dim
-        self.real = real = real_of(precision)
-        self.precision = precision
-        self.cells = scene.domain.cells
-        self.dx = scene.domain.dx
-        self.inv_dx = 1.0 / self.dx
-        self.size = tuple(scene.domain.size)
-        self.n = n = len(seeded.x)
-        self.wall = scene.domain.wall_cells
-        self.p2g_mode = p2g_mode
+class MPMSolver(Solver):
+    kind = "mpm"
+    has_elastic_energy = True
+    has_solid_test = True
+    fusable = ("p2g", "grid_update", "g2p", "plasticity")
 
-        # -- materials present (by particle index into scene.materials) -------
-        used = sorted(set(int(k) for k in seeded.material))
+    def __init__(self, plan, seeded, precision="f32", p2g_mode="atomic"):
+        self.setup_common(plan, precision)
+        dim, real = self.dim, self.real
+        self.p2g_mode = p2g_mode
+        self.n_init = len(seeded.x)
+
+        # -- materials present (by particle index into the plan's materials) -------
+        used = list(plan.used)
+        mats = plan.materials
         self.mat_ids = used
-        self.models = {k: materials_mod.build(scene.materials[k], dim, real) for k in used}
-        self.rho = {k: float(scene.materials[k].density) for k in used}
+        self.models = {k: materials_mod.build(mats[k], dim, real) for k in used}
+        self.rho = {k: float(mats[k].density) for k in used}
         self.single = len(used) == 1
         self.uses_F = any(m.uses_F for m in self.models.values())
         self.uses_J = any(m.uses_J for m in self.models.values())
         self.plastic = any(m.plastic for m in self.models.values())
-        self.max_wave_speed = max(scene.materials[k].wave_speed for k in used)
+        self.max_wave_speed = max(mats[k].wave_speed for k in used)
         # viscous water reads the velocity gradient; RPIC stores only C's skew part, so the
         # full grad v is kept apart for the stress (nothing extra for any other scene)
-        self.keep_grad_v = (scene.transfer.scheme == "rpic"
+        self.keep_grad_v = (plan.scheme == "rpic"
                             and any(m.uses_velocity_gradient for m in self.models.values()))
         # explicit viscosity: kinematic nu = eta / rho of the most diffusive viscous material
-        self.nu_max = max((float(scene.materials[k].viscosity) / self.rho[k] for k in used
+        self.nu_max = max((float(mats[k].viscosity) / self.rho[k] for k in used
                            if self.models[k].uses_velocity_gradient), default=0.0)
 
         # -- particle state ---------------------------------------------------
-        self.x = ti.Vector.field(dim, real, n)
-        self.v = ti.Vector.field(dim, real, n)
-        self.C = ti.Matrix.field(dim, dim, real, n)
-        self.m = ti.field(real, n)
-        self.mat = ti.field(ti.i32, n)
-        self.F = ti.Matrix.field(dim, dim, real, n) if self.uses_F else None
-        self.J = ti.field(real, n) if self.uses_J else None
-        self.Jp = ti.field(real, n) if self.plastic else None
-        self.grad_v = ti.Matrix.field(dim, dim, real, n) if self.keep_grad_v else None
+        self.own_state(ParticleState(dim, real, particle_capacity(plan, len(seeded.x)), F=self.uses_F,
+                                     J=self.uses_J, Jp=self.plastic, grad_v=self.keep_grad_v,
+                                     dynamic=plan.dynamic))
 
         # -- grid, stencil, transfer -----------------------------------------
-        order = scene.transfer.order
+        order = plan.order
         if order < 2:
             raise ValueError("MLS-MPM needs a quadratic or cubic B-spline (transfer.order = 2 or 3)")
         self.stencil = BSpline(order, dim, real)
         self.layout = GridLayout("collocated", dim, self.cells, self.dx, real,
-                                 need_old=scene.transfer.scheme == "flip", split=True)
+                                 need_old=plan.scheme == "flip", split=True)
         self.grid = self.layout.groups[0]
-        self.transfer = Transfer(scene.transfer.scheme, self.layout, self.stencil,
-                                 scene.transfer.flip_alpha, atomic=(p2g_mode == "atomic"))
+        self.transfer = Transfer(plan.scheme, self.layout, self.stencil,
+                                 plan.flip_alpha, atomic=(p2g_mode == "atomic"))
         self.D_inv = self.transfer.D_inv
 
-        self.gravity = tuple(float(g) for g in scene.gravity)
-        self.has_gravity = plan.has_gravity
-        self.boundary = scene.domain.boundary
-        self.colliders = [Collider(c, dim, real) for c in scene.colliders]
+        self.colliders = [Collider(c, dim, real) for c in plan.colliders]
         self.vmax2 = ti.field(real, ())           # max |v_p|^2 after the last G2P
         self.hmax = ti.field(real, ())            # largest snow hardening factor (plastic scenes)
         self.hmax[None] = 1.0
         # P-wave speed per material; snow's grows with sqrt(h) as it hardens
-        self.wave_speeds = [(scene.materials[k].wave_speed, self.models[k].plastic) for k in used]
+        self.wave_speeds = [(mats[k].wave_speed, self.models[k].plastic) for k in used]
         # keep particles where the stencil stays on the grid: nodes floor(X - shift) ..
         # floor(X - shift) + order must lie in [0, cells].  Quadratic: X in [0.5, cells - 0.5)
         # is enough, [1, cells - 1] leaves half a cell; cubic needs X in [1, cells - 1), so it
@@ -109,54 +102,63 @@ class MPMSolver:
         self.x_lo = edge * self.dx
         self.x_hi = tuple(s - edge * self.dx for s in self.size)
 
-        self.binning = None
         self.binned = False
         self.G = None                             # binned P2G: per-particle stress affine momentum
         self.stress_pass = False                  # ... computed in a pass of its own (3D solids)
         if p2g_mode == "binned":
             from taichi_apic.solvers.binning import SlabBinning
             if SlabBinning.fits(self):
-                self.binning = SlabBinning(self)
+                self.binning = SlabBinning(self, count=self.state.n_active)
                 self.binned = True
                 if dim == 3 and self.uses_F:
                     self.stress_pass = True
-                    self.G = ti.Matrix.field(dim, dim, real, n)
+                    self.G = ti.Matrix.field(dim, dim, real, self.n)
             else:
                 self.p2g_mode = "atomic"
                 self.transfer.atomic = True
 
+        if plan.dynamic:       # emitters and sinks (sources.py)
+            from taichi_apic.sources import ParticleSources
+            self.sources = ParticleSources(plan, self.state, self.solid_cells(), self.x_lo, self.x_hi,
+                                           self.binning)
         self.load(seeded)
 
     # ------------------------------------------------------------------ set-up
     def load(self, s):
-        import numpy as np
-        dim = self.dim
-        # seeded particles may touch the domain's faces: clamp them where G2P keeps them, so
-        # the first P2G's stencil stays on the grid (a particle at x = 0 would write node -1)
-        x = np.clip(np.asarray(s.x, np.float64), self.x_lo, np.asarray(self.x_hi))
-        self.x.from_numpy(x.astype(np.float64 if self.precision == "f64" else np.float32))
-        self.v.from_numpy(s.v.astype(self.x.to_numpy().dtype))
-        self.m.from_numpy(s.mass.astype(self.x.to_numpy().dtype))
-        self.mat.from_numpy(s.material.astype(np.int32))
-        self.C.fill(0)
-        if self.grad_v is not None:
-            self.grad_v.fill(0)
-        if self.F is not None:
-            eye = np.broadcast_to(np.eye(dim), (self.n, dim, dim)).copy()
-            self.F.from_numpy(eye.astype(self.x.to_numpy().dtype))
-        if self.J is not None:
-            self.J.fill(1)
-        if self.Jp is not None:
-            self.Jp.fill(1)
-        if self.binning is not None:
-            self.binning.sort()
-        self.measure_speed()
+        """Seeded particles in (x clamped where G2P keeps particles, so the first P2G's stencil
+        stays on the grid: a particle at x = 0 would write node -1), undeformed."""
+        self.state.load(s, self.x_lo, self.x_hi)
+        if self.sources is not None:
+            self.sources.reset()
+        self.after_load()
+
+    def solid_cells(self):
+        """Cells no particle may be emitted into (numpy bool): the wall band and every
+        collider (SDF < 0 at the cell centre), as the fluid marks its static solids."""
+        f = ti.field(ti.i32, self.cells)
+        self._mark_solid_cells(f)
+        return f.to_numpy() != 0
+
+    @ti.kernel
+    def _mark_solid_cells(self, out: ti.template()):
+        for I in ti.grouped(out):
+            t = 0
+            for d in ti.static(range(self.dim)):
+                if I[d] < self.wall or I[d] >= self.cells[d] - self.wall:
+                    t = 1
+            if ti.static(len(self.colliders) > 0):
+                xc = (I.cast(self.real) + self.real(0.5)) * self.real(self.dx)
+                for c in ti.static(self.colliders):
+                    d, _n = c.sdf_normal(xc)
+                    if d < 0.0:
+                        t = 1
+            out[I] = t
 
     @ti.kernel
     def measure_speed(self):
         """vmax2 = max_p |v_p|^2 (for the first adaptive dt)."""
         self.vmax2[None] = 0
-        for p in self.x:
+        for p in range(self.state.live()):
             ti.atomic_max(self.vmax2[None], self.v[p].norm_sqr())
 
     # ------------------------------------------------------------------ stages
@@ -180,7 +182,7 @@ class MPMSolver:
             grad_v = self.grad_v[p]
         G = ti.Matrix.zero(self.real, self.dim, self.dim)
         for k in ti.static(self.mat_ids):
-            if ti.static(self.single) or self.mat[p] == k:
+            if ti.static(self.single) or self.material[p] == k:
                 model = self.models[k]
                 tau = model.kirchhoff(F, J, Jp, grad_v)
                 G = (-dt * self.real(self.D_inv / self.rho[k]) * self.m[p]) * tau
@@ -205,11 +207,11 @@ class MPMSolver:
         for water's cheap stress, the scatter computes it inline and saves the pass."""
         if ti.static(self.binned):
             if ti.static(self.stress_pass):
-                for p in self.x:
+                for p in range(self.state.live()):
                     self.G[p] = self.stress_affine(p, dt)
             self.binning.scatter(dt)
         else:
-            for p in self.x:
+            for p in range(self.state.live()):
                 self.p2g_particle(p, dt)
 
     @ti.kernel
@@ -271,7 +273,7 @@ class MPMSolver:
         s = False
         for k in ti.static(self.mat_ids):
             if ti.static(self.models[k].solid):
-                s = s or self.mat[p] == k
+                s = s or self.material[p] == k
         return s
 
     @ti.func
@@ -280,7 +282,7 @@ class MPMSolver:
         self.vmax2[None] = 0
         lo = self.real(self.x_lo)
         hi = ti.Vector([self.real(c) for c in ti.static(self.x_hi)])
-        for p in self.x:
+        for p in range(self.state.live()):
             v_new, C_new, grad_v = self.transfer.g2p(self.x[p], self.v[p])
             # mixed scenes: F only for solids, J only for water
             if ti.static(self.uses_F):
@@ -308,11 +310,11 @@ class MPMSolver:
         """Snow return mapping on every snow particle (Stomakhin 2013); tracks the largest
         hardening factor h = exp(xi (1 - J_p)), which stiffens the material by h."""
         self.hmax[None] = 1.0
-        for p in self.x:
+        for p in range(self.state.live()):
             for k in ti.static(self.mat_ids):
                 model = self.models[k]
                 if ti.static(model.plastic):
-                    if ti.static(self.single) or self.mat[p] == k:
+                    if ti.static(self.single) or self.material[p] == k:
                         F, Jp = model.plasticity(self.F[p], self.Jp[p])
                         self.F[p], self.Jp[p] = F, Jp
                         ti.atomic_max(self.hmax[None], model.hardening(Jp))
@@ -349,7 +351,7 @@ class MPMSolver:
             Jp = self.Jp[p]
         e = ti.cast(0.0, self.real)
         for k in ti.static(self.mat_ids):
-            if ti.static(self.single) or self.mat[p] == k:
+            if ti.static(self.single) or self.material[p] == k:
                 e = self.m[p] / self.real(self.rho[k]) * self.models[k].energy(F, J, Jp)
         return e
 
@@ -364,63 +366,45 @@ class MPMSolver:
                 v = self.grid.v[I]
                 self.grid.v[I] = v + dt * (ti.cast(strength, self.real) * r - 2.0 * ti.sqrt(ti.cast(strength, self.real)) * v)
 
-    def particle_fields(self):
-        """Every per-particle field that exists (what sorting permutes and checkpoints keep)."""
-        return [f for f in (self.x, self.v, self.C, self.m, self.mat, self.F, self.J, self.Jp, self.grad_v)
-                if f is not None]
-
-    def checkpoint_fields(self):
-        """name -> field: all state a substep carries over (what checkpoints store and restore).
-
-        Particles in their current (sorted) order, the max speed and hardening the next
-        dt is computed from, and the binning state (rows particles were sorted into, slab
-        bounds, the re-sort flag), so a restored run scatters in the same order.
-        The grid velocity is kept for inspection; nothing needs it on resume: P2G's
-        accumulators are zero between substeps, and grid_update writes v (and FLIP's dv)
-        before G2P reads them."""
-        out = {k: getattr(self, k) for k in ("x", "v", "C", "m", "mat", "F", "J", "Jp", "grad_v")
-               if getattr(self, k) is not None}
-        out["vmax2"] = self.vmax2
-        out["hmax"] = self.hmax          # snow's hardening: the next dt's wave bound reads it
-        out["grid_v"] = self.grid.v
+    def own_fields(self):
+        """The max speed and hardening the next dt is computed from, and the grid velocity
+        (for inspection; nothing needs it on resume: P2G's accumulators are zero between
+        substeps, and grid_update writes v, and FLIP's dv, before G2P reads them)."""
+        out = {"vmax2": self.vmax2, "hmax": self.hmax, "grid_v": self.grid.v}
         if self.grid.dv is not None:
             out["grid_dv"] = self.grid.dv
-        if self.binning is not None:
-            out.update(self.binning.state_fields())
         return out
 
-    def copy_state_from(self, other):
-        """Take particle state from another solver of the same scene (e.g. after a scheme change)."""
-        for name in ("x", "v", "C", "m", "mat", "F", "J", "Jp"):
-            a, b = getattr(self, name), getattr(other, name, None)
-            if a is not None and b is not None:
-                a.copy_from(b)
-        if self.grad_v is None and getattr(other, "grad_v", None) is not None:
-            self.C.copy_from(other.grad_v)   # from RPIC's skew C: take the full gradient back
-        if self.grad_v is not None:
-            # RPIC viscous from another scheme: the full gradient is the other's own, or its C
-            # (PIC, FLIP and APIC keep the full gradient in C)
-            src = getattr(other, "grad_v", None)
-            self.grad_v.copy_from(src if src is not None else other.C)
-        if self.binning is not None:
-            self.binning.sort()
-        self.measure_speed()
+    def material_events(self):
+        return [(k, m) for k, m in sorted(self.models.items()) if m.plastic and hasattr(m, "events")]
 
     # ------------------------------------------------------------------ step
-    def stage_calls(self, fused=True):
-        """(name, callable(dt)) in pipeline order; names match ``effects.plan``.
-        ``fused``: one launch per substep (``substep``) instead of one per stage."""
-        if fused:
-            def substep(dt):
-                if self.substep_fused(dt) and self.binning is not None:
-                    self.binning.sort()
-            return [("substep", substep)]
-        calls = [("p2g", self.p2g), ("grid_update", self.grid_update), ("g2p", self.g2p)]
-        if self.plastic:
-            calls.append(("plasticity", lambda dt: self.plasticity()))
+    def stage_p2g(self, t, dt):
         if self.binning is not None:
-            calls.append(("rebin", lambda dt: self.binning.maybe_sort()))
-        return calls
+            self.binning.maybe_sort()       # particles drifted, or the live set changed
+        self.p2g(dt)
+
+    def stage_grid_update(self, t, dt):
+        self.grid_update(dt)
+
+    def stage_g2p(self, t, dt):
+        self.g2p(dt)
+
+    def stage_plasticity(self, t, dt):
+        self.plasticity()
+
+    def fuse(self, names):
+        """The whole MLS-MPM step in one launch (on a 2-core VM a launch costs more than a
+        short stage); particles are re-sorted after it when they drifted out of their bins."""
+        if names != [n for n in self.fusable if n in self.plan.stage_names()]:
+            raise ValueError(f"the MPM step fuses p2g, grid_update, g2p (and plasticity), not {names}")
+
+        def substep(t, dt):
+            if self.binning is not None:
+                self.binning.maybe_sort()   # emitters or sinks changed the live set
+            if self.substep_fused(dt) and self.binning is not None:
+                self.binning.sort()
+        return substep
 
     def max_speed(self) -> float:
         return float(self.vmax2[None]) ** 0.5
@@ -444,7 +428,3 @@ class MPMSolver:
             dt = min(dt, wave_cfl * self.dx / c)
         return dt
 
-    # ------------------------------------------------------------------ reads
-    def particle_arrays(self):
-        out = {"x": self.x.to_numpy(), "v": self.v.to_numpy(), "material": self.mat.to_numpy()}
-        return out

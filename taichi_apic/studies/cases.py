@@ -33,6 +33,8 @@ import os
 
 import numpy as np
 
+from taichi_apic.seeding import taylor_green_velocity
+
 try:  # Python >= 3.11
     import tomllib
 except ModuleNotFoundError:  # pragma: no cover
@@ -72,15 +74,6 @@ def transfer_label(label):
     """Display name: PIC, FLIP 0.95, APIC ..."""
     scheme, a = parse_transfer(label)
     return f"FLIP {a:g}" if scheme == "flip" else scheme.upper()
-
-
-def fluid_wall_cells(scene_wall, order):
-    """Wall band of the fluid solver: domain.wall_cells raised to the stencil's minimum."""
-    try:
-        from taichi_apic.solvers.fluid import MIN_WALL
-    except Exception:  # pragma: no cover - the solver module is importable wherever Taichi is
-        MIN_WALL = {1: 1, 2: 1, 3: 2}
-    return max(int(scene_wall), int(MIN_WALL.get(int(order), 1)))
 
 
 def crossings(t, s):
@@ -154,6 +147,10 @@ class Case:
             tm.pop("dt", None)
         if k.get("frames"):
             tm["frames"] = int(k["frames"])
+        if self.solver == "fluid":
+            pr = data.setdefault("pressure", {})
+            pr["kind"] = k["pressure"]
+            pr["tol"] = float(k["tol"])
         ppc = int(k["ppc"])
         root = round(ppc ** 0.5)
         for b in data["bodies"]:
@@ -174,10 +171,8 @@ class Case:
 
     def wall(self, data, k):
         """Thickness of the wall band in metres."""
-        w = int(data["domain"].get("wall_cells", 3))
-        if self.solver == "fluid":
-            w = fluid_wall_cells(w, k["order"])
-        return w * self.dx(data)
+        from taichi_apic.effects import wall_band
+        return wall_band(int(data["domain"].get("wall_cells", 3)), k["order"]) * self.dx(data)
 
     # ---------------------------------------------------------------- hooks
     def adapt(self, data, k):
@@ -382,17 +377,6 @@ class RotatingDiskFluid(FluidCase):
         return {"error": abs(1.0 - r), "KE_ratio": r, "L_ratio": _ratio(obs[-1]["L"], obs[0]["L"])}
 
 
-def taylor_green_field(x, lo, hi):
-    """u = sin(pi X) cos(pi Y), v = -cos(pi X) sin(pi Y), X, Y = (x - lo) / (hi - lo): peak 1 m/s,
-    no normal flow through the box walls (a steady state of the inviscid closed box)."""
-    X = (x[:, 0] - lo) / (hi[0] - lo)
-    Y = (x[:, 1] - lo) / (hi[1] - lo)
-    v = np.zeros_like(x)
-    v[:, 0] = np.sin(math.pi * X) * np.cos(math.pi * Y)
-    v[:, 1] = -np.cos(math.pi * X) * np.sin(math.pi * Y)
-    return v
-
-
 class TaylorGreen(FluidCase):
     name = "taylor_green"
     title = "Taylor-Green vortex, inviscid (fluid)"
@@ -418,7 +402,7 @@ class TaylorGreen(FluidCase):
 
     def seed(self, scene, seeded):
         lo, hi = self.box(scene)
-        seeded.v = taylor_green_field(seeded.x, lo, hi)
+        seeded.v = taylor_green_velocity(seeded.x, lo, hi)
         return seeded
 
     def evaluate(self, obs, sim, ctx):

@@ -111,7 +111,7 @@ class GridNoise:
     def reduce(self):
         self.acc[None] = 0
         self.v2[None] = 0
-        for p in range(self.s.n):
+        for p in range(self.s.state.live()):
             v_pic, C_, g_ = self.pic.g2p(self.s.x[p], self.s.v[p])
             self.acc[None] += (self.s.v[p] - v_pic).cast(ti.f64).norm_sqr()
             self.v2[None] += self.s.v[p].cast(ti.f64).norm_sqr()
@@ -119,7 +119,7 @@ class GridNoise:
     def __call__(self):
         """(noise, RMS speed), both in m/s."""
         self.reduce()
-        n = max(1, self.s.n)
+        n = max(1, self.s.count())
         return math.sqrt(float(self.acc[None]) / n), math.sqrt(float(self.v2[None]) / n)
 
 
@@ -134,20 +134,23 @@ def case_scene(case: Case, grid=None, frames=None):
 def solid_models(sim):
     """Per material index: is it a solid (elastic, snow)?  None when no particle has F."""
     import numpy as np
-    if getattr(sim.solver, "F", None) is None:
+    st = sim.solver.state
+    if not st.has("F"):
         return None
-    solid = np.array([m.model != "water" for m in sim.scene.materials])
-    return solid if solid[np.unique(sim.solver.mat.to_numpy())].any() else None
+    solid = np.array([m.model != "water" for m in sim.plan.materials])
+    return solid if solid[np.unique(st.material.to_numpy()[:st.count()])].any() else None
 
 
 def bulk_detF(solver, solid_models):
     """1st and 99th percentile of det F (det F_E J_p for snow) over solid particles.
     (The mask is rebuilt each time: the binned P2G re-sorts the particles.)"""
     import numpy as np
-    solid = solid_models[solver.mat.to_numpy()]
-    d = np.linalg.det(solver.F.to_numpy().astype(np.float64))
-    if getattr(solver, "Jp", None) is not None:
-        d = d * solver.Jp.to_numpy()
+    st = solver.state
+    n = st.count()
+    solid = solid_models[st.material.to_numpy()[:n]]
+    d = np.linalg.det(st.F.to_numpy()[:n].astype(np.float64))
+    if st.has("Jp"):
+        d = d * st.Jp.to_numpy()[:n]
     p1, p99 = np.percentile(d[solid], [1, 99])
     return float(p1), float(p99)
 
@@ -171,27 +174,42 @@ def run_case(case: Case, precision: str = "f32", grid=None, frames=None, progres
     E0 = E_min = guard.total_energy(row)
     A0 = guard.scale(row, E0)
     res.energy_growth = 0.0
-    while fail is None and sim.frame < scene.time.frames:
-        sim.advance_frame()
-        row = sim.diagnostics()
-        fail = guard.check(row)
-        if fail is not None:
-            break
-        E = guard.total_energy(row)
-        E_min = min(E_min, E)
-        res.energy_growth = max(res.energy_growth, (E - E_min) / A0)
-        res.energy_end = (E - E0) / A0
-        res.final_ke = row["kinetic_energy"] / A0
-        res.mass_change = max(res.mass_change, abs(row["mass"] - M0) / M0)
-        if noise is not None:
-            nz, vr = noise()
-            res.noise.append(nz)
-            res.rms_speed.append(vr)
-        if solid is not None:
-            q = bulk_detF(sim.solver, solid)
-            res.detF_bulk = q if res.detF_bulk is None else (min(res.detF_bulk[0], q[0]), max(res.detF_bulk[1], q[1]))
-        if progress:
-            progress(res, sim)
+
+    class Measure:
+        """Observer after the guard: energy, mass, grid noise and det F of every frame."""
+
+        def frame(self, sim, row):
+            nonlocal E_min
+            if sim.frame == 0:
+                return None
+            E = guard.total_energy(row)
+            E_min = min(E_min, E)
+            res.energy_growth = max(res.energy_growth, (E - E_min) / A0)
+            res.energy_end = (E - E0) / A0
+            res.final_ke = row["kinetic_energy"] / A0
+            res.mass_change = max(res.mass_change, abs(row["mass"] - M0) / M0)
+            if noise is not None:
+                nz, vr = noise()
+                res.noise.append(nz)
+                res.rms_speed.append(vr)
+            if solid is not None:
+                q = bulk_detF(sim.solver, solid)
+                res.detF_bulk = q if res.detF_bulk is None else (min(res.detF_bulk[0], q[0]),
+                                                                 max(res.detF_bulk[1], q[1]))
+            if progress:
+                progress(res, sim)
+            return None
+
+    last = {}
+
+    class Last:
+        def frame(self, sim, r):
+            last["row"] = r
+
+    end = sim.run([guard, Last(), Measure()], first_row=False) if fail is None else None
+    if end is not None and end.stop is not None:
+        fail = end.stop.failure
+    row = last.get("row", row)
     res.survived = sim.frame - (1 if fail is not None else 0)
     res.steps = sim.steps
     res.min_dt = sim.min_dt

@@ -246,31 +246,16 @@ class _Entry:
         self.fresh = True
 
 
-def reset(sim, seeded):
-    """Back to the seeded state: particles reloaded, clock and stage timers at zero."""
-    sim.solver.load(seeded)
-    sim.frame = 0
-    sim.t = 0.0
-    sim.last_dt = 0.0
-    sim.last_substeps = 0
-    if hasattr(sim, "steps"):
-        sim.steps = 0
-    if hasattr(sim, "min_dt"):
-        sim.min_dt = math.inf
-        sim.frame_min_dt = 0.0
-    sim.stage_seconds = {name: 0.0 for name, _ in sim.calls}
-
-
 def _copy_seeded(s):
     from taichi_apic.seeding import Seeded
     return Seeded(s.x.copy(), s.v.copy(), s.material.copy(), s.mass.copy(), s.volume.copy())
 
 
 class _FluidProbe:
-    """Wraps the fluid 'project' stage: per-solve iterations, residual and divergence left."""
+    """A stage after the fluid's 'project' (registered in the plan): per-solve iterations,
+    residual and divergence left."""
 
-    def __init__(self, sim):
-        self.sim = sim
+    def __init__(self):
         self.clear()
 
     def clear(self):
@@ -280,19 +265,20 @@ class _FluidProbe:
         self.div_max = 0.0
         self.div_sum = 0.0
 
-    def wrap(self, call):
-        def project(dt):
-            call(dt)
-            s = self.sim.solver
-            st = s.last_solve
-            if st is not None:
-                self.solves += 1
-                self.iters += int(st.iterations)
-                self.res_max = max(self.res_max, float(st.residual))
-            d = float(s.div_after[None])
-            self.div_max = max(self.div_max, d)
-            self.div_sum += d
-        return project
+    def stage(self):
+        from taichi_apic.effects import Stage
+        return Stage("probe_projection", "study probe: the pressure solve's iterations, residual and the "
+                                         "divergence it left", after="project", call=self.record)
+
+    def record(self, solver, t, dt):
+        st = solver.last_solve
+        if st is not None:
+            self.solves += 1
+            self.iters += int(st.iterations)
+            self.res_max = max(self.res_max, float(st.residual))
+        d = solver.max_divergence
+        self.div_max = max(self.div_max, d)
+        self.div_sum += d
 
     def metrics(self):
         n = max(self.solves, 1)
@@ -324,98 +310,89 @@ class Runner:
         t0 = time.perf_counter()
         scene = case.scene(k)
         seeded = case.seed(scene, seed_scene(scene))
-        sim = Simulation(scene, precision=k["precision"], seeded=_copy_seeded(seeded))
+        probe = _FluidProbe() if case.solver == "fluid" else None
+        sim = Simulation(scene, precision=k["precision"], seeded=_copy_seeded(seeded),
+                         extra_stages=[probe.stage()] if probe is not None else ())
         import taichi as ti
         ti.sync()
         self.sims_built += 1
         e = _Entry(ckey, sim, seeded, time.perf_counter() - t0)
-        e.unfused = None
-        names = [n for n, _ in sim.calls]
-        unfused = sim.solver.stage_calls(fused=False)
-        if [n for n, _ in unfused] != names:
-            e.unfused = unfused
-        e.fused_calls = list(sim.calls)
-        e.probe = _FluidProbe(sim) if case.solver == "fluid" else None
-        # stages that are separate kernels anyway (fluid) are timed in the timed runs themselves
-        sim.stage_timing = bool(self.stages and e.unfused is None)
-        if e.probe is not None:
-            e.fused_calls = [(n, e.probe.wrap(c) if n == "project" else c) for n, c in e.fused_calls]
-            sim.calls = e.fused_calls
+        # a solver that fuses stages is timed per stage in a separate unfused run; stages that
+        # are separate kernels anyway (fluid) are timed in the timed runs themselves
+        e.fuses = [n for n, _ in sim.solver.stages(fused=True)] != [n for n, _ in sim.solver.stages(fused=False)]
+        e.probe = probe
+        sim.stage_timing = bool(self.stages and not e.fuses)
         self.entry = e
         return e
 
     def _set_runtime(self, e, case, k):
         """Run-time knobs on a built Simulation: the time table, the pressure solver."""
         scene = case.scene(k)
-        e.sim.scene = scene
-        e.sim.frame_dt = 1.0 / scene.time.fps
-        if case.solver == "fluid":
-            p = e.sim.solver.pressure
-            p.kind = k["pressure"]
-            p.tol = float(k["tol"])
+        e.sim.retime(scene)
         return scene
 
     # ------------------------------------------------------------ one run
     def _run_frames(self, e, frames, case=None, observe=False, what=""):
         import taichi as ti
+
+        from taichi_apic.simulation import Stop
         sim = e.sim
-        reset(sim, e.seeded)
+        sim.reset()
         if e.probe is not None:
             e.probe.clear()
-        obs = []
-        status = "ok"
-        parts = None
-        if observe:
-            row = sim.diagnostics()
-            if case.uses_particles:
-                parts = sim.particles()
-            obs.append(case.observe(sim, row, parts))
-        wall = cpu = 0.0
-        steps = 0
-        frame_walls = []
-        for f in range(frames):
-            t0 = time.perf_counter()
-            c0 = time.process_time()
-            n, _dt = sim.advance_frame()
-            ti.sync()
-            dw = time.perf_counter() - t0
-            wall += dw
-            cpu += time.process_time() - c0
-            frame_walls.append(dw)
-            steps += n
-            if observe:
-                row = sim.diagnostics()
-                if case.uses_particles:
-                    parts = sim.particles()
-                obs.append(case.observe(sim, row, parts))
-                if row["nonfinite"]:
-                    status = f"non-finite values at frame {sim.frame}"
-                    break
-            if self.progress is not None:
-                self.progress.update(extra=f"  {what} frame {f + 1}/{frames}")
-        return {"wall": wall, "cpu": cpu, "steps": steps, "obs": obs, "status": status, "frame_walls": frame_walls,
-                "stages": dict(sim.stage_seconds) if sim.stage_timing else None}
+        out = {"wall": 0.0, "cpu": 0.0, "steps": 0, "obs": [], "status": "ok", "frame_walls": []}
+        progress = self.progress
+
+        class Timer:
+            """Observer: wall and CPU time of each frame's step alone; the case's observations."""
+
+            def before_frame(self, sim):
+                self.t0 = time.perf_counter()
+                self.c0 = time.process_time()
+
+            def computed(self, sim):
+                ti.sync()
+                dw = time.perf_counter() - self.t0
+                out["wall"] += dw
+                out["cpu"] += time.process_time() - self.c0
+                out["frame_walls"].append(dw)
+                out["steps"] += sim.last_substeps
+
+            def frame(self, sim, row):
+                if observe:
+                    parts = sim.particles() if case.uses_particles else None
+                    out["obs"].append(case.observe(sim, row, parts))
+                    if row["nonfinite"]:
+                        return Stop(f"non-finite values at frame {sim.frame}")
+                if progress is not None and sim.frame > 0:
+                    progress.update(extra=f"  {what} frame {sim.frame}/{frames}")
+                return None
+
+        end = sim.run([Timer()], frames=frames, first_row=observe, rows=observe)
+        if end.stop is not None:
+            out["status"] = end.stop.reason
+        out["stages"] = dict(sim.stage_seconds) if sim.stage_timing else None
+        return out
 
     def _warm_up(self, e, frames_hint):
         """Compile: one frame of the fused path (timed), one of the unfused stage kernels."""
         import taichi as ti
         sim = e.sim
-        reset(sim, e.seeded)
+        sim.reset()
         t0 = time.perf_counter()
         sim.advance_frame()
         sim.diagnostics()
         ti.sync()
         first = time.perf_counter() - t0
-        if self.stages and e.unfused is not None:
-            sim.calls = e.unfused
-            reset(sim, e.seeded)
+        if self.stages and e.fuses:
+            sim.use_fused(False)
+            sim.reset()
             sim.advance_frame()
-            sim.calls = e.fused_calls
+            sim.use_fused(True)
         return first
 
     def run_config(self, cfg):
         """Run one configuration; returns its CSV row (a dict)."""
-        import taichi as ti
         case = CASES[cfg["case"]]
         k = case.knobs(cfg)
         r = resolve(cfg)
@@ -454,7 +431,7 @@ class Runner:
                     if len(runs) >= self.repeats and (total >= self.min_total_s or len(runs) >= 15):
                         break
                     runs.append(self._run_frames(e, frames, what=what))
-                if self.stages and e.unfused is not None:
+                if self.stages and e.fuses:
                     stages = self._stage_run(e, frames, what)
                 elif self.stages:
                     by_wall = sorted(runs, key=lambda x: x["wall"])
@@ -494,14 +471,14 @@ class Runner:
     def _stage_run(self, e, frames, what):
         """Seconds per stage: one run of the unfused stage kernels, synchronised after each."""
         sim = e.sim
-        sim.calls = e.unfused
+        sim.use_fused(False)
         sim.stage_timing = True
         try:
             self._run_frames(e, frames, what=what + " (stages)")
             return dict(sim.stage_seconds)
         finally:
             sim.stage_timing = False
-            sim.calls = e.fused_calls
+            sim.use_fused(True)
 
 
 def _median(xs):

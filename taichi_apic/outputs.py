@@ -1,7 +1,8 @@
-"""Per-frame sinks: they read a Simulation between frames and write files.
+"""Per-frame outputs: they read a Simulation between frames and write files.
 
-Nothing here runs inside a step.  No sink leaves a truncated file that a reader
-would take for complete, whenever the process is killed:
+Nothing here runs inside a step (``FrameOutputs`` is the observer of ``Simulation.run``
+that drives them).  No output leaves a truncated file that a reader would take for
+complete, whenever the process is killed:
 
 * PNG frames, particle files, videos and checkpoints are written to a temporary
   name in the same folder and renamed into place;
@@ -155,6 +156,25 @@ class ParticleExporter:
         path = os.path.join(self.dir, f"{frame:05d}.{self.fmt}")
         with atomic.atomic_target(path, suffix=f".tmp.{self.fmt}") as tmp:
             write_particles(tmp, parts["x"], parts["v"], parts["material"])
+
+
+class FrameOutputs:
+    """The observer (``Simulation.run``) that writes each frame: its image, its particle
+    file (when the scene exports them) and its CSV row, the row last, so a row in the file
+    means its frame's image and particle file exist.  ``last_written``: the newest frame
+    with all three (``written_through`` at the start, for a resumed run)."""
+
+    def __init__(self, writer, renderer, csv, exporter=None, written_through=None):
+        self.writer, self.renderer, self.csv, self.exporter = writer, renderer, csv, exporter
+        self.last_written = written_through
+
+    def frame(self, sim, row):
+        parts = sim.particles()
+        self.writer.write(sim.frame, self.renderer.render(parts))
+        if self.exporter is not None:
+            self.exporter.write(sim.frame, parts)
+        self.csv.write(row)
+        self.last_written = sim.frame
 
 
 def finite(row: dict) -> bool:

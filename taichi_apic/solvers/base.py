@@ -1,0 +1,179 @@
+"""The contract every solver implements, and what ``Simulation``, the guard, diagnostics
+and checkpoints rely on (nothing outside ``solvers/`` probes a solver for more).
+
+A solver is built from a ``Plan`` (``effects.plan``) and the seeded particles::
+
+    solver = SomeSolver(plan, seeded, precision, p2g_mode)
+
+and owns
+
+``state``     a ``ParticleState`` (x, v, C, m, material; F, J, J_p, grad v as the plan asks;
+              capacity and live count)
+``sources``   a ``ParticleSources`` when the plan has emitters or sinks, else None
+``transfer``  the shared ``transfers.Transfer`` it uses (diagnostics read its affine flag,
+              D and stencil)
+
+and provides
+
+``stages(fused)``       the plan's stages as ``(name, call(t, dt))`` in order: a stage named N
+                        runs the solver's ``stage_N(t, dt)`` (or, for an extra stage registered
+                        with a ``call``, ``call(solver, t, dt)``).  ``fused=True`` may merge runs
+                        of the solver's own stages into fewer launches (``fuse``).
+``stable_dt(cfl, wave_cfl, max_dt)``  the largest stable substep now
+``max_speed()``         max |v_p| after the last step (host)
+``diagnostics()``       the solver's own diagnostics columns (dict; counts of sources added)
+``state_fields()``      name -> field: all device state a substep carries over (checkpoints
+                        copy it by reflection: the particles, the sources and ``own_fields``)
+``load(seeded)``        back to a seeded state; ``copy_state_from(other)`` takes another
+                        solver's particles (the playground's scheme switch)
+``notices()``           one-line messages for the user after a frame (e.g. capacity full)
+``pull(dt, c, strength, radius)``  the playground's pull: grid velocities near c accelerate
+                        toward it (a damped spring), between the grid update and G2P
+
+Optional abilities are flags with defaults here, not attributes to probe:
+``has_elastic_energy`` (then ``elastic_energy_density(p)`` is a ``ti.func``),
+``has_solid_test`` (then ``is_solid(p)`` is a ``ti.func``), ``material_events()``.
+"""
+from __future__ import annotations
+
+from typing import Callable, Dict, List, Tuple
+
+StageCall = Callable[[float, float], None]
+
+
+class Solver:
+    kind = "solver"                 # the scene's ``solver`` value
+    has_elastic_energy = False
+    has_solid_test = False
+    fusable: Tuple[str, ...] = ()   # own stages ``fuse`` can merge (a contiguous run of them)
+
+    # set by every solver's __init__ (``setup_common``)
+    plan = None
+    state = None
+    sources = None
+    binning = None                  # the binned CPU P2G (``solvers/binning.py``) or None
+    p2g_mode = "atomic"
+
+    def setup_common(self, plan, precision):
+        """The geometry every solver shares, read from the plan."""
+        from taichi_apic.runtime import real as real_of
+        self.plan = plan
+        self.dim = plan.dim
+        self.precision = precision
+        self.real = real_of(precision)
+        self.cells = tuple(plan.cells)
+        self.dx = float(plan.dx)
+        self.inv_dx = 1.0 / self.dx
+        self.size = tuple(plan.size)
+        self.wall = int(plan.wall)
+        self.boundary = plan.boundary
+        self.gravity = tuple(float(g) for g in plan.gravity)
+        self.has_gravity = plan.has_gravity
+
+    def own_state(self, state):
+        """Take ``state`` as this solver's particles; x, v, C, m, material, F, J, Jp, grad_v
+        become attributes too (the kernels' shorthand for ``self.state.<name>``)."""
+        self.state = state
+        self.n = state.n
+        for k in ("x", "v", "C", "m", "material", "F", "J", "Jp", "grad_v"):
+            setattr(self, k, getattr(state, k))
+
+    # ---------------------------------------------------------------- the step
+    def stages(self, fused: bool = True) -> List[Tuple[str, StageCall]]:
+        """The plan's stages as calls (see the module docstring)."""
+        calls = [(s.name, self.stage_call(s)) for s in self.plan.stages]
+        if fused and self.fusable:
+            names = [n for n, _ in calls]
+            own = [i for i, n in enumerate(names) if n in self.fusable]
+            if own and own == list(range(own[0], own[-1] + 1)) and len(own) > 1:
+                calls[own[0]:own[-1] + 1] = [("substep", self.fuse([names[i] for i in own]))]
+        return calls
+
+    def stage_call(self, stage) -> StageCall:
+        if stage.call is not None:
+            return lambda t, dt, f=stage.call: f(self, t, dt)
+        method = getattr(self, f"stage_{stage.name}", None)
+        if method is None:
+            raise NotImplementedError(f"the {self.kind} solver has no stage {stage.name!r} "
+                                      f"(a plan stage without a call must be one of the solver's own)")
+        return method
+
+    def fuse(self, names: List[str]) -> StageCall:
+        """One call running the solver's own stages ``names`` (in order) in fewer launches."""
+        raise NotImplementedError
+
+    # sources: the same two stages for every solver (``sources.py``)
+    def stage_emit(self, t, dt):
+        self.sources.emit_stage(t, dt)
+
+    def stage_sink(self, t, dt):
+        self.sources.sink()
+
+    # ---------------------------------------------------------------- the contract
+    def stable_dt(self, cfl: float, wave_cfl: float, max_dt: float) -> float:
+        raise NotImplementedError
+
+    def max_speed(self) -> float:
+        raise NotImplementedError
+
+    def load(self, seeded):
+        raise NotImplementedError
+
+    def pull(self, dt, c, strength, radius):
+        raise NotImplementedError(f"the {self.kind} solver has no pull")
+
+    def own_diagnostics(self) -> Dict[str, object]:
+        """The solver's own diagnostics columns (none by default)."""
+        return {}
+
+    def own_fields(self) -> Dict[str, object]:
+        """Device state of the solver besides particles and sources (max speed, grid, ...)."""
+        return {}
+
+    def material_events(self):
+        """(material index, model) of the models that count events in their return mapping."""
+        return []
+
+    # ---------------------------------------------------------------- shared
+    def count(self) -> int:
+        """Live particles now."""
+        return self.state.count()
+
+    def diagnostics(self) -> Dict[str, object]:
+        out = dict(self.own_diagnostics())
+        if self.sources is not None:
+            out.update(self.sources.counts())
+        else:
+            out.update({"n_particles": self.state.n, "emitted": 0, "removed": 0, "not_emitted": 0,
+                        "emitted_energy": 0.0})
+        return out
+
+    def state_fields(self) -> Dict[str, object]:
+        out = dict(self.state.state_fields())
+        if self.sources is not None:
+            out.update(self.sources.state_fields())
+        out.update(self.own_fields())
+        if self.binning is not None:
+            out.update(self.binning.state_fields())
+        return out
+
+    def after_load(self):
+        """After the particles changed wholesale: re-sort the bins, measure the speed."""
+        if self.binning is not None:
+            self.binning.sort()
+        self.measure_speed()
+
+    def copy_state_from(self, other):
+        self.state.copy_from(other.state)
+        if self.sources is not None and other.sources is not None:
+            self.sources.copy_from(other.sources)
+        self.after_load()
+
+    def notices(self) -> List[str]:
+        if self.sources is None:
+            return []
+        msg = self.sources.capacity_notice()
+        return [msg] if msg else []
+
+    def particle_arrays(self):
+        return self.state.arrays()
