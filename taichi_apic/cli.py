@@ -255,8 +255,8 @@ def _compile_key(scene, threads) -> str:
 
 class _Progress:
     """The run's console observer: one progress line per frame (eta from the frames after the
-    first, which compiles), the solver's notices on stderr, and, once the first frame ran,
-    the record that this configuration's kernels are in Taichi's cache."""
+    first, which compiles) and, once the first frame ran, the record that this
+    configuration's kernels are in Taichi's cache."""
 
     def __init__(self, scene, key, quiet, tty):
         self.scene, self.key, self.quiet, self.tty = scene, key, quiet, tty
@@ -270,8 +270,6 @@ class _Progress:
 
     def frame(self, sim, row):
         from taichi_apic import runtime
-        for msg in sim.notices:
-            print(msg, file=sys.stderr)
         if sim.frame == self.frame0:
             return None                 # the first row: no frame computed yet
         if sim.frame == self.frame0 + 1:
@@ -440,7 +438,7 @@ def cmd_run(args) -> int:
     from taichi_apic.guard import DEFAULT_ENERGY_JUMP, Guard
     from taichi_apic.render.writer import FrameWriter
     from taichi_apic.simulation import Simulation
-    from taichi_apic.outputs import DiagnosticsCSV, FrameOutputs, FrameRenderer, ParticleExporter
+    from taichi_apic.outputs import DiagnosticsCSV, FrameOutputs, FrameRenderer, Notices, ParticleExporter
     from taichi_apic.solvers.binning import cpu_threads
 
     t_setup = time.perf_counter()
@@ -527,7 +525,7 @@ def cmd_run(args) -> int:
     progress = _Progress(scene, key, quiet=args.quiet, tty=tty)
     # the order is the contract: the guard sees a frame first (a failed frame is not written),
     # then its files, then the console, then the snapshot of what was written
-    observers = [guard, outputs, progress]
+    observers = [Notices(), guard, outputs, progress]
     if gui is not None:
         observers.insert(0, gui)
     if snap is not None:

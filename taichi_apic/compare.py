@@ -20,7 +20,6 @@ from __future__ import annotations
 import csv
 import math
 import os
-import re
 import shutil
 import time
 from dataclasses import replace
@@ -52,17 +51,13 @@ def add_arguments(p):
 
 
 def parse_transfer(token: str, source: str):
-    token = token.strip().lower()
-    if token in ("pic", "apic", "rpic"):
-        return token, None, token.upper()
-    if token == "flip":
-        return "flip", 1.0, "FLIP"
-    m = re.fullmatch(r"flip(0?\.\d+|1(\.0*)?|0)", token)
-    if m:
-        a = float(m.group(1))
-        return "flip", a, f"FLIP {a:g}"
-    raise CompareError(f"{source}: --transfers: {token!r} is not a transfer; allowed: pic, flip, flip<alpha> "
-                       f"(e.g. flip0.95), apic, rpic")
+    """(scheme, alpha, label) of one ``--transfers`` name (``effects.parse_transfer``)."""
+    from taichi_apic.effects import parse_transfer as parse, transfer_label
+    try:
+        scheme, alpha = parse(token)
+    except ValueError as e:
+        raise CompareError(f"{source}: --transfers: {e}") from None
+    return scheme, alpha, transfer_label(token)
 
 
 def _revalidate(scene):
@@ -188,7 +183,7 @@ def run(args) -> int:
 def run_variant(name, label, scene, out, quiet):
     from taichi_apic.render.writer import write_png_atomic
     from taichi_apic.simulation import Simulation
-    from taichi_apic.outputs import FrameRenderer
+    from taichi_apic.outputs import FrameRenderer, Notices
     from taichi_apic.validation import DamBreak
     os.makedirs(os.path.join(out, "frames"), exist_ok=True)
     sim = Simulation(scene)
@@ -232,7 +227,7 @@ def run_variant(name, label, scene, out, quiet):
                 print(f"   frame {sim.frame}/{scene.time.frames}  wall {wall:.1f} s", end="\r", flush=True)
             return None
 
-    end = sim.run([Recorder()])
+    end = sim.run([Notices(), Recorder()])
     status = "ok" if end.stop is None else end.stop.reason
     if tty:
         print()

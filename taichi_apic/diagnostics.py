@@ -41,14 +41,16 @@ COUNT_COLUMNS = ("n_particles", "emitted", "removed", "not_emitted")
 @ti.data_oriented
 class Diagnostics:
     """Reductions over a solver's particles (``state``), its transfer's affine flag and D,
-    and its elastic-energy hook where it has one (``has_elastic_energy``)."""
+    and its elastic-energy hook where it has one (``has_elastic_energy``).  A solver without
+    a grid transfer (``transfer = None``) carries no affine terms."""
 
     def __init__(self, solver):
         self.s = solver
         self.state = solver.state
         self.dim = solver.dim
-        self.affine = solver.transfer.affine
-        self.D = float(solver.transfer.D)
+        tr = solver.transfer
+        self.affine = tr is not None and tr.affine
+        self.D = float(tr.D) if tr is not None else 0.0
         nL = 1 if self.dim == 2 else 3
         self.mass = ti.field(ti.f64, ())
         self.P = ti.Vector.field(self.dim, ti.f64, ())
@@ -62,10 +64,9 @@ class Diagnostics:
         self.has_energy = bool(solver.has_elastic_energy)
         # the channels' sample offsets and an f64 copy of the solver's stencil, for D_ap where
         # it is not a constant (linear weights)
-        stencil = solver.transfer.stencil
-        self.constant_D = stencil.has_constant_D
-        self.stencil = BSpline(stencil.order, self.dim, ti.f64)
-        self.channels = [(tuple(g.offset), tuple(g.components)) for g in solver.transfer.layout.groups]
+        self.constant_D = tr is None or tr.stencil.has_constant_D
+        self.stencil = BSpline(tr.stencil.order, self.dim, ti.f64) if tr is not None else None
+        self.channels = [(tuple(g.offset), tuple(g.components)) for g in tr.layout.groups] if tr is not None else []
         self.dx = float(solver.dx)
 
     @ti.kernel

@@ -106,6 +106,39 @@ class Plan:
         return tuple(describe_collider(c) for c in self.colliders)
 
 
+TRANSFERS_ALLOWED = "pic, flip, flip<alpha> (e.g. flip0.95), apic, rpic"
+
+
+def parse_transfer(token):
+    """The one reader of transfer names (command lines, studies, compare): 'pic' -> ('pic', None);
+    'flip0.95' -> ('flip', 0.95); 'flip' / 'flip1' -> ('flip', 1.0).  ValueError (one line,
+    with what is allowed) otherwise."""
+    t = str(token).strip().lower()
+    if t in ("pic", "apic", "rpic"):
+        return t, None
+    if t.startswith("flip"):
+        try:
+            a = 1.0 if t == "flip" else float(t[4:])
+        except ValueError:
+            a = None
+        if a is not None and 0.0 <= a <= 1.0:
+            return "flip", a
+        if a is not None:
+            raise ValueError(f"{token!r}: the FLIP fraction {a:g} lies outside [0, 1]; allowed: {TRANSFERS_ALLOWED}")
+    raise ValueError(f"{token!r} is not a transfer; allowed: {TRANSFERS_ALLOWED}")
+
+
+def transfer_token(scheme: str, alpha=None) -> str:
+    """The name ``parse_transfer`` reads back: 'apic', 'flip0.95'."""
+    return f"flip{float(alpha):g}" if scheme == "flip" else scheme
+
+
+def transfer_label(token) -> str:
+    """Display name of a transfer name: PIC, FLIP 0.95, APIC, RPIC."""
+    scheme, a = parse_transfer(token)
+    return f"FLIP {a:g}" if scheme == "flip" else scheme.upper()
+
+
 def wall_band(wall_cells: int, order: int) -> int:
     """The wall band in cells, for both solvers: ``domain.wall_cells`` raised to what the
     stencil needs (1 cell for linear and quadratic B-splines, 2 for cubic), so a particle
@@ -173,10 +206,11 @@ def pressure_settings(scene) -> PressureSettings:
                             else float(p.volume_correction))
 
 
-def plan(scene, extra=()) -> Plan:
+def plan(scene, extra=(), solver_stages=None) -> Plan:
     """The plan a scene calls for, with ``extra`` stages registered from outside (see the
-    module docstring)."""
-    p = build_plan(scene)
+    module docstring).  ``solver_stages(plan)``: the solver's own stages (default: the
+    solver named by ``scene.solver``, ``SOLVER_STAGES``)."""
+    p = build_plan(scene, solver_stages)
     for s in extra:
         names = p.stage_names()
         if s.name in names:
@@ -191,7 +225,7 @@ def plan(scene, extra=()) -> Plan:
     return p
 
 
-def build_plan(scene) -> Plan:
+def build_plan(scene, solver_stages=None) -> Plan:
     used_models, used = [], []
     emitters = tuple(scene.emitters)
     for name in [b.material for b in scene.bodies] + [e.material for e in emitters]:
@@ -223,8 +257,8 @@ def build_plan(scene) -> Plan:
              plastic="snow" in used_models, viscous=viscous, pressure=pressure_settings(scene),
              emitters=emitters, sinks=tuple(scene.sinks), max_particles=scene.max_particles,
              ppc_max=max([e.ppc for e in emitters] + [b.ppc for b in scene.bodies]), dt_mode=dt_mode)
-    stages = _mpm_stages(p, mats_used) if scene.solver == "mpm" else _fluid_stages(p)
-    p.stages = _source_stages(p) + stages + _sink_stages(p)
+    stages = (solver_stages or SOLVER_STAGES[scene.solver])(p)
+    p.stages = _source_stages(p) + list(stages) + _sink_stages(p)
     return p
 
 
@@ -249,7 +283,9 @@ def _grid_forces(p: Plan) -> str:
     return ", ".join(parts)
 
 
-def _mpm_stages(p: Plan, mats) -> List[Stage]:
+def mpm_stages(p: Plan) -> List[Stage]:
+    """The MLS-MPM step (``solvers/mpm.py``)."""
+    mats = [p.materials[k] for k in p.used]
     stress = ", ".join(f"{m.name}: {MODEL_LABEL[m.model]}" + (" + viscosity" if m.model == "water" and m.viscosity > 0 else "")
                        for m in mats)
     state = []
@@ -265,7 +301,7 @@ def _mpm_stages(p: Plan, mats) -> List[Stage]:
     return st
 
 
-def _fluid_stages(p: Plan) -> List[Stage]:
+def fluid_stages(p: Plan) -> List[Stage]:
     """The MAC-fluid step (``solvers/fluid.py``); names are the solver's stage kernels."""
     solids = f"{p.wall}-cell wall band" + (f", {len(p.colliders)} collider(s) (SDF < 0 at the cell centre)"
                                            if p.colliders else "")
@@ -294,6 +330,10 @@ def _fluid_stages(p: Plan) -> List[Stage]:
            Stage("g2p", _transfer_g2p(p) + " per component"),
            Stage("advect", "RK2 midpoint through the grid velocity; out of colliders, into the interior")]
     return st
+
+
+# scene.solver -> its stage list (a new solver brings its own: ``Solver.plan_stages``)
+SOLVER_STAGES = {"mpm": mpm_stages, "fluid": fluid_stages}
 
 
 def _source_stages(p: Plan) -> List[Stage]:

@@ -95,7 +95,3 @@ class GridLayout:
         else:
             raise ValueError(f"unknown grid layout {kind!r}")
         self.collocated = kind == "collocated"
-
-    def sample_position(self, group: ChannelGroup, I):
-        """Python-side position of sample I of a group (for tests and tools)."""
-        return [(I[d] + group.offset[d]) * self.dx for d in range(self.dim)]

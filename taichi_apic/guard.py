@@ -4,8 +4,8 @@ After each frame one kernel scans the particles on the device (nothing is copied
 to the host but a dozen scalars), and the diagnostics row the CSV gets anyway is
 read.  Three checks:
 
-* ``nonfinite``  a particle float (x, v, C, F, J, Jp: every float field the solver
-                 lists in ``particle_fields()``) or a diagnostics value is NaN or
+* ``nonfinite``  a particle float (x, v, C, F, J, Jp: every float field of the
+                 solver's ``ParticleState``) or a diagnostics value is NaN or
                  inf.  The test reads the float's exponent bits, so fast-math
                  compilation cannot fold it away.
 * ``outside``    a particle lies outside the domain box [0, size] on some axis.

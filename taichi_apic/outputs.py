@@ -158,6 +158,19 @@ class ParticleExporter:
             write_particles(tmp, parts["x"], parts["v"], parts["material"])
 
 
+class Notices:
+    """The observer that prints the solver's one-line notices of each frame (a full capacity,
+    say) on ``stream`` (stderr); first in the list, so the frame a guard stops still says them."""
+
+    def __init__(self, stream=None):
+        self.stream = stream
+
+    def frame(self, sim, row):
+        import sys
+        for msg in sim.notices:
+            print(msg, file=self.stream or sys.stderr)
+
+
 class FrameOutputs:
     """The observer (``Simulation.run``) that writes each frame: its image, its particle
     file (when the scene exports them) and its CSV row, the row last, so a row in the file

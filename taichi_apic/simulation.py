@@ -67,18 +67,23 @@ class RunEnd:
 class Simulation:
     def __init__(self, scene, precision=None, p2g_mode=None, seeded=None, fused=True, extra_stages=(),
                  solver_cls=None):
+        """``solver_cls``: a class implementing ``solvers/base.py``'s contract (default: the one
+        ``SOLVERS`` names for ``scene.solver``)."""
         self.scene = scene
         self.precision = precision or scene.output.precision
         self.extra_stages = tuple(extra_stages)
-        self.plan = effects.plan(scene, extra=self.extra_stages)
+        self.solver_cls = solver_cls or solver_class(scene.solver)
+        self.plan = self._plan()
         self.seeded = seeded if seeded is not None else seed_scene(scene)
         self.p2g_mode = p2g_mode if p2g_mode is not None else default_p2g_mode()
-        self.solver_cls = solver_cls or solver_class(scene.solver)
         self.fused = fused
         self.stage_timing = False
         self.notices = []              # one-line messages of the last frame (capacity full, ...)
         self._build_solver()
         self.reset_clock()
+
+    def _plan(self):
+        return effects.plan(self.scene, extra=self.extra_stages, solver_stages=self.solver_cls.plan_stages)
 
     def _build_solver(self):
         self.solver = self.solver_cls(self.plan, self.seeded, self.precision, self.p2g_mode)
@@ -116,6 +121,7 @@ class Simulation:
         self.frame_dt = 1.0 / scene.time.fps
         if scene.solver == "fluid":
             ps = effects.pressure_settings(scene)
+            self.plan.pressure = ps
             self.solver.pressure.kind = ps.kind
             self.solver.pressure.tol = ps.tol
 
@@ -130,7 +136,7 @@ class Simulation:
         """Rebuild the solver with another transfer scheme, keeping the particles and the clock."""
         old = self.solver
         self.scene = replace(self.scene, transfer=replace(self.scene.transfer, scheme=scheme))
-        self.plan = effects.plan(self.scene, extra=self.extra_stages)
+        self.plan = self._plan()
         self._build_solver()
         self.solver.copy_state_from(old)
 

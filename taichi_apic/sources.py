@@ -390,3 +390,4 @@ class ParticleSources:
     def copy_from(self, other: "ParticleSources"):
         for k, f in self.state_fields().items():
             f.copy_from(other.state_fields()[k])
+        self.nozzles_on, self.capacity_warned, self.last_t = other.nozzles_on, other.capacity_warned, other.last_t

@@ -49,7 +49,6 @@ class Transfer:
         self.atomic = atomic
         self.affine = scheme in ("apic", "rpic")       # particles carry affine momentum
         self.flip = scheme == "flip"
-        self.needs_old = self.flip
         # D_p^-1 (isotropic, constant) for quadratic / cubic; None for linear
         self.D_inv = stencil.D_inv_scale * self.inv_dx ** 2 if stencil.has_constant_D else 0.0
         self.D = 1.0 / self.D_inv if stencil.has_constant_D else 0.0

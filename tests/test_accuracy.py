@@ -10,8 +10,10 @@ import os
 import pytest
 
 from taichi_apic.studies import accuracy
-from taichi_apic.studies.cases import CASES, crossings, parse_transfer, period_from_crossings
-from taichi_apic.studies.report import fit_slope, pareto, write_outputs
+from taichi_apic.effects import parse_transfer
+from taichi_apic.studies.cases import CASES, crossings, period_from_crossings
+from taichi_apic.studies.accuracy import write_outputs
+from taichi_apic.studies.report import fit_slope, pareto
 from taichi_apic.studies.sweep import COLUMNS, config_key, num, read_results, run_sweep
 
 G, T_FALL = 9.81, 0.3

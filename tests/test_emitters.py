@@ -230,7 +230,7 @@ def test_snow_cannon_keeps_its_count_and_energy_budget():
     p = sim.particles()
     fresh = p["material"] == sc.material_index("snow")
     assert fresh.sum() == r["emitted"]
-    assert np.all(p["x"][fresh][:, 0] >= 0.05 - 1e-6)
+    assert np.all(p["x"][fresh][:, 0] >= 0.13 - 1e-6)
     assert np.median(p["x"][fresh][:, 0]) > 0.2
 
 

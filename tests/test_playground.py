@@ -60,3 +60,33 @@ def test_pause_reset_cycle_pull_quit():
 
     pg.handle("press", "escape")
     assert not pg.running
+
+
+def test_pull_works_on_a_fluid_scene():
+    """The pull is a plan stage for both solvers.  On the MAC fluid it acts on the face
+    velocities after the grid update, before the projection, which keeps the pulled flow
+    divergence-free.  A tank at rest stays at rest without the pull (the control); with the
+    cursor inside the water the liquid near it moves toward the cursor, and the projection
+    still leaves max|div u| at its tolerance of the divergence before it.  (A pull toward a
+    point, k r, is a gradient field: the projection removes most of it, and what moves the
+    water is the part the radius cut-off, the damping and the free surface leave; it still
+    moves the tank at rest by ten times its rest speed within one frame.)"""
+    scene = apply_overrides(load_scene(os.path.join(ROOT, "scenes", "hydrostatic_tank_2d.toml")), grid=24)
+    pg = Playground(scene)
+    names = [n for n, _ in pg.sim.calls]
+    assert names[names.index("pull") - 1:names.index("pull") + 2] == ["grid_update", "pull", "project"], names
+    s = pg.sim.solver
+    pg.sim.advance_frame()
+    rest = s.max_speed()
+    assert rest < 1e-3                                # no pull: the tank is at rest
+    x0 = s.x.to_numpy()[:s.count()]
+    cursor = (0.7, 0.25)
+    pg.handle("press", "LMB", cursor)
+    pg.sim.advance_frame()
+    v = s.v.to_numpy()[:s.count()]
+    r = np.asarray(cursor) - x0
+    near = np.linalg.norm(r, axis=1) < pg.pull_radius
+    assert near.sum() > 20
+    assert np.mean(np.sum(v[near] * r[near], axis=1)) > 0       # toward the cursor
+    assert s.max_speed() > max(10 * rest, 1e-2)
+    assert s.max_divergence <= s.plan.pressure.tol * s.divergence_before * (1 + 1e-6) + 1e-9

@@ -1,7 +1,8 @@
 """The contract every solver implements, and what ``Simulation``, the guard, diagnostics
 and checkpoints rely on (nothing outside ``solvers/`` probes a solver for more).
 
-A solver is built from a ``Plan`` (``effects.plan``) and the seeded particles::
+A solver is built from a ``Plan`` (``effects.plan``, whose stage list the solver's class
+gives: ``plan_stages``) and the seeded particles::
 
     solver = SomeSolver(plan, seeded, precision, p2g_mode)
 
@@ -11,7 +12,7 @@ and owns
               capacity and live count)
 ``sources``   a ``ParticleSources`` when the plan has emitters or sinks, else None
 ``transfer``  the shared ``transfers.Transfer`` it uses (diagnostics read its affine flag,
-              D and stencil)
+              D and stencil), or None for a solver without a grid transfer
 
 and provides
 
@@ -79,6 +80,15 @@ class Solver:
             setattr(self, k, getattr(state, k))
 
     # ---------------------------------------------------------------- the step
+    @classmethod
+    def plan_stages(cls, plan):
+        """The solver's own stages for ``plan`` (``effects.Stage`` list; the plan adds the
+        sources' emit and sink around them).  The built-in solvers' lists live in
+        ``effects.py``, so ``check`` prints them without importing Taichi; a new solver
+        overrides this."""
+        from taichi_apic.effects import SOLVER_STAGES
+        return SOLVER_STAGES[cls.kind](plan)
+
     def stages(self, fused: bool = True) -> List[Tuple[str, StageCall]]:
         """The plan's stages as calls (see the module docstring)."""
         calls = [(s.name, self.stage_call(s)) for s in self.plan.stages]

@@ -20,7 +20,7 @@ compare-and-swap loop on CPU; it is what makes P2G most of an MPM substep.  Here
 3. P2G runs the even slabs in parallel (one task per slab, particles serially
    inside a task, plain ``g = g + d`` adds), then the odd slabs.
 4. G2P (the fluid: advection) flags a particle that drifted more than ``margin``
-   rows from the row it was sorted into, the fluid's emitters and sinks flag
+   rows from the row it was sorted into, emitters and sinks (``sources.py``) flag
    every change of the live set; the host then sorts again.
 
 Taichi 1.7 hands each thread one contiguous chunk of at least 512 iterations,
@@ -241,6 +241,3 @@ class SlabBinning:
         into, slab bounds, the re-sort flag), so a restored run scatters in the same order."""
         return {"bin_row0": self.row0, "bin_slab_b": self.slab_b, "bin_slab_p": self.slab_p,
                 "bin_flag": self.flag}
-
-    def slab_rows(self):
-        return self.slab_b.to_numpy()

@@ -230,7 +230,7 @@ class FluidSolver(Solver):
     def measure_speed(self):
         """vmax2 = max_p |v_p|^2 (for the first adaptive dt)."""
         self.vmax2[None] = 0
-        for p in range(self.live()):
+        for p in range(self.state.live()):
             ti.atomic_max(self.vmax2[None], self.v[p].norm_sqr())
 
     @ti.kernel
@@ -253,10 +253,6 @@ class FluidSolver(Solver):
             self.static_type[I] = t
 
     # ------------------------------------------------------------------ helpers
-    @ti.func
-    def live(self):
-        return self.state.live()
-
     @ti.func
     def source_at(self, J):
         """Index of the active nozzle whose inflow boundary cell J is, else -1."""
@@ -376,7 +372,7 @@ class FluidSolver(Solver):
         hi = ti.Vector([c - 1 for c in ti.static(self.cells)])
         # blocks of particles, each with its own bounding box of cells (no atomics: the
         # box is exact whatever the schedule), then the blocks' boxes combined serially
-        n = self.live()
+        n = self.state.live()
         nb = (n + _PBLOCK - 1) // _PBLOCK
         ti.loop_config(block_dim=1)
         for b in range(nb):
@@ -425,7 +421,7 @@ class FluidSolver(Solver):
     @ti.func
     def p2g_body(self):
         """Every live particle's P2G in one parallel loop (float atomics)."""
-        for p in range(self.live()):
+        for p in range(self.state.live()):
             self.p2g_particle(p, 0)
 
     @ti.func
@@ -668,7 +664,7 @@ class FluidSolver(Solver):
     def g2p_body(self):
         """u_p, C_p from the transfer (PIC / FLIP blend / APIC / RPIC); vmax2 = max |u_p|^2."""
         self.vmax2[None] = 0
-        for p in range(self.live()):
+        for p in range(self.state.live()):
             v_new, C_new, _grad = self.transfer.g2p(self.x[p], self.v[p])
             self.v[p] = v_new
             self.C[p] = C_new
@@ -677,7 +673,7 @@ class FluidSolver(Solver):
     @ti.func
     def advect_body(self, dt):
         """x <- x + dt u(x + dt/2 u(x)) (u: grid velocity); out of colliders, into the interior."""
-        for p in range(self.live()):
+        for p in range(self.state.live()):
             x0 = self.x[p]
             u0 = self.v[p]                  # PIC / APIC / RPIC: the gathered grid velocity
             if ti.static(self.flip):

@@ -379,9 +379,20 @@ class MPMSolver(Solver):
         return [(k, m) for k, m in sorted(self.models.items()) if m.plastic and hasattr(m, "events")]
 
     # ------------------------------------------------------------------ step
+    def stages(self, fused=True):
+        """The plan's stages; unfused, with the binned P2G's host-side re-sort after the step
+        (where the fused step re-sorts too), so both orders of launching leave the particles
+        in the same order at every frame boundary."""
+        calls = super().stages(fused)
+        if not fused and self.binning is not None:
+            names = [n for n, _ in calls]
+            last = max(names.index(n) for n in self.fusable if n in names)
+            calls.insert(last + 1, ("rebin", lambda t, dt: self.binning.maybe_sort()))
+        return calls
+
     def stage_p2g(self, t, dt):
-        if self.binning is not None:
-            self.binning.maybe_sort()       # particles drifted, or the live set changed
+        if self.sources is not None and self.binning is not None:
+            self.binning.maybe_sort()       # the emitter or sink changed the live set
         self.p2g(dt)
 
     def stage_grid_update(self, t, dt):
@@ -400,8 +411,8 @@ class MPMSolver(Solver):
             raise ValueError(f"the MPM step fuses p2g, grid_update, g2p (and plasticity), not {names}")
 
         def substep(t, dt):
-            if self.binning is not None:
-                self.binning.maybe_sort()   # emitters or sinks changed the live set
+            if self.sources is not None and self.binning is not None:
+                self.binning.maybe_sort()   # the emitter or sink changed the live set
             if self.substep_fused(dt) and self.binning is not None:
                 self.binning.sort()
         return substep

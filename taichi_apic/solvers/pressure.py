@@ -1083,11 +1083,6 @@ class PressureSolver:
                 it += 1
         return it, float(_k_true_residual(V, F, Lt, src, T, dim, False, not self.serial)), src
 
-    # ---------------------------------------------------------------- checks
-    def residual_inf(self) -> float:
-        """||rhs - A p||_inf / ||rhs||_inf recomputed in numpy from the user fields
-        (against the unprojected rhs)."""
-        return residual_numpy(self.cell_type.to_numpy(), self.rhs.to_numpy(), self.p.to_numpy())
 
 
 def apply_numpy(cell_type, p) -> np.ndarray:

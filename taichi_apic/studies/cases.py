@@ -33,6 +33,7 @@ import os
 
 import numpy as np
 
+from taichi_apic.effects import parse_transfer
 from taichi_apic.seeding import taylor_green_velocity
 
 try:  # Python >= 3.11
@@ -54,26 +55,6 @@ METRICS = ("pos_err", "L_ratio", "KE_ratio", "energy_err", "energy_drift_max", "
 
 # fluid cell types (solvers/pressure.py)
 _FLUID = 1
-
-
-def parse_transfer(label):
-    """'pic' -> ('pic', None); 'flip0.95' -> ('flip', 0.95); 'flip' / 'flip1' -> ('flip', 1.0)."""
-    label = str(label).strip().lower()
-    if label in ("pic", "apic", "rpic"):
-        return label, None
-    if label.startswith("flip"):
-        rest = label[4:]
-        a = 1.0 if rest == "" else float(rest)
-        if not 0.0 <= a <= 1.0:
-            raise ValueError(f"transfer {label!r}: the FLIP fraction must lie in [0, 1]")
-        return "flip", a
-    raise ValueError(f"transfer {label!r}: allowed pic, flip<alpha> (e.g. flip0.95), apic, rpic")
-
-
-def transfer_label(label):
-    """Display name: PIC, FLIP 0.95, APIC ..."""
-    scheme, a = parse_transfer(label)
-    return f"FLIP {a:g}" if scheme == "flip" else scheme.upper()
 
 
 def crossings(t, s):

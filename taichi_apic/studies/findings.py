@@ -11,7 +11,8 @@ import os
 
 import numpy as np
 
-from taichi_apic.studies.cases import CASES, transfer_label
+from taichi_apic.effects import transfer_label
+from taichi_apic.studies.cases import CASES
 from taichi_apic.studies.report import (COST, case_table, cell, copy_plots, cost, dx_of, environment, fit_slope,
                                         fmt, now, ok, pareto, stage_share, varied)
 from taichi_apic.studies.sweep import config_key, num

@@ -19,7 +19,8 @@ import time
 
 import numpy as np
 
-from taichi_apic.studies.cases import CASES, METRICS, parse_transfer, transfer_label
+from taichi_apic.effects import transfer_label
+from taichi_apic.studies.cases import CASES, METRICS
 from taichi_apic.studies.sweep import config_key, label, num, parse_stages, read_results, resolve
 
 COLORS = {"pic": "#d62728", "flip0.9": "#ffbb78", "flip0.95": "#ff7f0e", "flip0.99": "#bcbd22", "flip1": "#8c564b",
@@ -352,18 +353,6 @@ def write_plots(out_dir, rows):
     return made
 
 
-def write_outputs(out_dir, configs, mode="full", report_path=None, log_path=None, cost_kind="wall", command=None):
-    set_cost(cost_kind)
-    rows = load_rows(out_dir, configs)
-    write_results_md(out_dir, rows)
-    plots = write_plots(out_dir, rows)
-    if report_path:
-        from taichi_apic.studies import findings
-        findings.write_report(report_path, out_dir, rows, plots, configs, mode=mode, log_path=log_path,
-                              command=command)
-    return rows
-
-
 # ---------------------------------------------------------------------------- environment
 def environment():
     info = {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count()}
@@ -408,5 +397,5 @@ def now():
     return time.strftime("%Y-%m-%d %H:%M")
 
 
-__all__ = ["load_rows", "pareto", "fit_slope", "write_outputs", "write_results_md", "write_plots", "case_table",
-           "varied", "METRICS", "parse_transfer"]
+__all__ = ["load_rows", "pareto", "fit_slope", "write_results_md", "write_plots", "case_table",
+           "varied", "METRICS", "set_cost"]

@@ -66,7 +66,8 @@ class Result:
     case: Case
     precision: str
     scene_name: str = ""
-    transfer: str = ""
+    transfer: str = ""              # the plan's description of the transfer
+    token: str = ""                 # its name (effects.parse_transfer): apic, flip0.95, ...
     frames: int = 0                 # frames asked for
     survived: int = 0               # frames completed without a guard failure
     steps: int = 0
@@ -159,11 +160,14 @@ def run_case(case: Case, precision: str = "f32", grid=None, frames=None, progres
              with_noise: bool = True) -> Result:
     """Run one case; the result says what was measured and which bound (if any) it broke."""
     from taichi_apic.guard import Guard
+    from taichi_apic.effects import transfer_token
+    from taichi_apic.outputs import Notices
     from taichi_apic.simulation import Simulation
     scene = case_scene(case, grid, frames)
     t0 = time.perf_counter()
     sim = Simulation(scene, precision=precision)
     res = Result(case, precision, scene_name=scene.name, transfer=sim.plan.transfer_label(),
+                 token=transfer_token(sim.plan.scheme, sim.plan.flip_alpha),
                  frames=scene.time.frames)
     guard = Guard(sim)
     noise = GridNoise(sim.solver) if with_noise else None
@@ -203,10 +207,12 @@ def run_case(case: Case, precision: str = "f32", grid=None, frames=None, progres
     last = {}
 
     class Last:
+        """Observer before the guard: the last row, also of the frame the guard stops at."""
+
         def frame(self, sim, r):
             last["row"] = r
 
-    end = sim.run([guard, Last(), Measure()], first_row=False) if fail is None else None
+    end = sim.run([Notices(), Last(), guard, Measure()], first_row=False) if fail is None else None
     if end is not None and end.stop is not None:
         fail = end.stop.failure
     row = last.get("row", row)
@@ -328,9 +334,10 @@ def _detF_text(r: Result) -> str:
 
 
 def _transfer_text(r: Result) -> str:
-    if r.transfer.startswith("FLIP"):
-        return "FLIP " + r.transfer.split("alpha = ")[1].split(",")[0] if "alpha = " in r.transfer else "FLIP"
-    return r.transfer + (f" (order {r.case.order})" if r.case.order else "")
+    from taichi_apic.effects import transfer_label
+    if r.token.startswith("flip"):
+        return transfer_label(r.token)
+    return transfer_label(r.token) + (f" (order {r.case.order})" if r.case.order else "")
 
 
 def _grid(head, rows) -> str:

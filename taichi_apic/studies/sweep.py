@@ -35,7 +35,8 @@ import os
 import sys
 import time
 
-from taichi_apic.studies.cases import CASES, KNOBS, METRICS, RUNTIME_KNOBS, parse_transfer
+from taichi_apic.effects import parse_transfer
+from taichi_apic.studies.cases import CASES, KNOBS, METRICS, RUNTIME_KNOBS
 
 KEY_KNOBS = KNOBS
 COLUMNS = (["key", "case", "status"] + list(KNOBS) + ["flip_alpha", "error", "error_label"] + list(METRICS)
@@ -96,7 +97,7 @@ def compile_key(cfg):
 
 def label(cfg, knobs=None):
     """Short text for plots: 'APIC g64 ppc4 o2 cfl0.5 f32' (only the knobs asked for)."""
-    from taichi_apic.studies.cases import transfer_label
+    from taichi_apic.effects import transfer_label
     r = resolve(cfg)
     parts = []
     for n in knobs or ("transfer", "grid", "ppc", "order", "cfl", "dt", "pressure", "tol", "precision"):
