@@ -9,6 +9,7 @@ import pytest
 
 from taichi_apic.cli import main
 from taichi_apic.diagnostics import FLUID_COLUMNS
+from taichi_apic.scene.loader import load_scene
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCENES = sorted(glob.glob(os.path.join(ROOT, "scenes", "**", "*.toml"), recursive=True))
@@ -32,7 +33,7 @@ def test_scene_runs_at_toy_size(scene, tmp_path):
     for r in rows:
         assert int(r["nonfinite"]) == 0
         for k, v in r.items():
-            if v == "" and k in FLUID_COLUMNS and "fluid" not in open(scene).read():
+            if v == "" and k in FLUID_COLUMNS and load_scene(scene).solver != "fluid":
                 continue                      # pressure columns stay empty for MPM
             assert math.isfinite(float(v)), (k, v)
     m0 = float(rows[0]["mass"])

@@ -291,11 +291,25 @@ def run(args) -> int:
                 sys.stderr.flush()
                 os.execv(sys.executable, _argv(args))
     write_outputs(out, configs, mode=mode, report_path=args.report, log_path=log, cost_kind=args.cost,
-                         command=_command(args))
+                  command=_command(args))
     if not args.quiet:
         print(f"wrote {os.path.join(out, 'results.csv')}, results.md, plots/"
               + (f" and {args.report}" if args.report else ""))
     return 0
+
+
+def write_outputs(out_dir, configs, mode="full", report_path=None, log_path=None, cost_kind="wall", command=None):
+    """results.md and the plots (``report``) from the sweep's CSV, and with ``report_path``
+    the findings report (``findings``, which builds on ``report``); returns the rows."""
+    from taichi_apic.studies import findings, report
+    report.set_cost(cost_kind)
+    rows = report.load_rows(out_dir, configs)
+    report.write_results_md(out_dir, rows)
+    plots = report.write_plots(out_dir, rows)
+    if report_path:
+        findings.write_report(report_path, out_dir, rows, plots, configs, mode=mode, log_path=log_path,
+                              command=command)
+    return rows
 
 
 def main(argv=None) -> int:
@@ -315,16 +329,3 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     raise SystemExit(main())
 
-
-def write_outputs(out_dir, configs, mode="full", report_path=None, log_path=None, cost_kind="wall", command=None):
-    """results.md and the plots (``report``) from the sweep's CSV, and with ``report_path``
-    the findings report (``findings``, which builds on ``report``); returns the rows."""
-    from taichi_apic.studies import findings, report
-    report.set_cost(cost_kind)
-    rows = report.load_rows(out_dir, configs)
-    report.write_results_md(out_dir, rows)
-    plots = report.write_plots(out_dir, rows)
-    if report_path:
-        findings.write_report(report_path, out_dir, rows, plots, configs, mode=mode, log_path=log_path,
-                              command=command)
-    return rows
