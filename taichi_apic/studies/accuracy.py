@@ -193,8 +193,33 @@ def add_arguments(p):
                    help="what the tables and plots count as cost: median wall time (default) or median CPU time "
                         "(for a single-threaded study on a shared machine)")
     p.add_argument("--arch", default="cpu")
-    p.add_argument("--threads", type=int)
+    p.add_argument("--threads", type=int, help="CPU threads per process (default: all; 1 per Dask worker)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_cluster_arguments(p)
+
+
+def add_cluster_arguments(p):
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="run on a local Dask cluster of N worker processes (0: one per core)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on the Dask cluster whose scheduler is at ADDRESS (e.g. tcp://10.0.0.5:8786)")
+
+
+def cluster_of(args):
+    """The Dask cluster the arguments ask for, or None (serial)."""
+    from taichi_apic.cli import UsageError
+    if args.workers is None and not args.scheduler:
+        return None
+    if args.workers is not None and args.scheduler:
+        raise UsageError("--workers and --scheduler: give one; allowed: --workers N (a local cluster) "
+                         "or --scheduler ADDRESS (a running one)")
+    if args.workers is not None and args.workers < 0:
+        raise UsageError(f"--workers: {args.workers} is negative; allowed: N >= 1, or 0 for one per core")
+    from taichi_apic.studies.distributed import Cluster, ClusterError
+    try:
+        return Cluster(workers=args.workers or None, scheduler=args.scheduler)
+    except ClusterError as e:
+        raise UsageError(str(e)) from None
 
 
 def _cases_arg(args):
@@ -215,7 +240,8 @@ def _argv(args):
         a.append("--quick")
     for flag, v in (("--cases", args.cases), ("--out", args.out), ("--repeats", args.repeats),
                     ("--report", args.report), ("--max-sims", args.max_sims), ("--arch", args.arch),
-                    ("--threads", args.threads), ("--cost", args.cost), ("--retime", args.retime or None)):
+                    ("--threads", args.threads), ("--cost", args.cost), ("--retime", args.retime or None),
+                    ("--workers", args.workers), ("--scheduler", args.scheduler)):
         if v is not None:
             a += [flag, str(v)]
     for flag, v in (("--retry-failed", args.retry_failed), ("--no-stages", args.no_stages), ("--quiet", args.quiet)):
@@ -231,7 +257,7 @@ def _command(args):
         a.append("--quick")
     for flag, v in (("--cases", args.cases), ("--out", args.out), ("--threads", args.threads),
                     ("--retime", args.retime or None), ("--cost", None if args.cost == "wall" else args.cost),
-                    ("--report", args.report)):
+                    ("--workers", args.workers), ("--scheduler", args.scheduler), ("--report", args.report)):
         if v is not None:
             a.append(f"{flag} {v}")
     return " ".join(a)
@@ -262,7 +288,22 @@ def run(args) -> int:
             os.path.abspath(__file__))), mode=mode)
         with open(env_path, "w") as f:
             json.dump(env, f, indent=1)
-    if not args.report_only:
+    cluster = None if args.report_only else cluster_of(args)
+    if cluster is not None:
+        from taichi_apic.studies import distributed
+        with cluster:
+            t0 = time.time()
+            res = distributed.run_sweep(cluster, configs, out, retry_failed=args.retry_failed,
+                                        repeats=args.repeats or (2 if args.quick else 3), stages=not args.no_stages,
+                                        progress=not args.quiet, arch=args.arch, threads=args.threads or 1)
+            with open(log, "a") as f:
+                f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} pid {os.getpid()} mode {mode} on {cluster.workers} "
+                        f"Dask workers: ran {len(res['ran'])}, skipped {len(res['skipped'])} in "
+                        f"{time.time() - t0:.1f} s\n")
+            if args.retime:
+                distributed.retime(cluster, configs, out, rounds=args.retime, progress=not args.quiet,
+                                   arch=args.arch, threads=args.threads or 1)
+    elif not args.report_only:
         from taichi_apic import runtime
         runtime.init(args.arch, "f32", threads=args.threads)
         from taichi_apic.studies.sweep import run_sweep

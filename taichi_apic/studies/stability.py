@@ -385,6 +385,8 @@ def add_arguments(p):
     p.add_argument("--threads", type=int, help="CPU threads (default: all)")
     p.add_argument("--arch", default="cpu", help="cpu | gpu | cuda | vulkan | metal")
     p.add_argument("--verbose", action="store_true", help="print each failure's guard message and the reasons")
+    from taichi_apic.studies.accuracy import add_cluster_arguments
+    add_cluster_arguments(p)
 
 
 def _write_csv(path, results):
@@ -415,10 +417,7 @@ def run(args) -> int:
     for p in precs:
         if p not in ("f32", "f64"):
             raise UsageError(f"--precision: {p!r} is not a precision; allowed: f32, f64 (comma list)")
-    from taichi_apic import runtime
-    runtime.init(args.arch, "f32", threads=args.threads)
-    results = []
-    t0 = time.perf_counter()
+    jobs = []
     for k in keys:
         c = case(k)
         for prec in precs:
@@ -426,13 +425,37 @@ def run(args) -> int:
             if args.quick:
                 grid = grid or TOY_GRID
                 frames = frames or toy_frames(c)
+            jobs.append((c, prec, grid, frames))
+
+    def report(r):
+        why = "" if r.passed else "  (" + "; ".join(r.problems) + ")"
+        print(f"{r.case.key:22s} {r.precision}  {'pass' if r.passed else 'FAIL'}  {r.survived}/{r.frames} frames, "
+              f"{r.steps} substeps, {r.wall_s:.1f} s{why}", flush=True)
+        if args.verbose and r.failure:
+            print("    " + r.failure)
+
+    t0 = time.perf_counter()
+    from taichi_apic.studies.accuracy import cluster_of
+    cluster = cluster_of(args)
+    if cluster is not None:      # one task per case and precision, each in a fresh worker runtime
+        from taichi_apic.studies.distributed import map_calls
+        found = [None] * len(jobs)
+        with cluster:
+            for i, r in map_calls(cluster, run_case, jobs, arch=args.arch, threads=args.threads or 1):
+                if isinstance(r, Exception):
+                    raise UsageError(f"stability case {jobs[i][0].key} {jobs[i][1]}: the task failed "
+                                     f"({type(r).__name__}: {r})")
+                found[i] = r
+                report(r)
+        results = found
+    else:
+        from taichi_apic import runtime
+        runtime.init(args.arch, "f32", threads=args.threads)
+        results = []
+        for c, prec, grid, frames in jobs:
             r = run_case(c, prec, grid=grid, frames=frames)
             results.append(r)
-            why = "" if r.passed else "  (" + "; ".join(r.problems) + ")"
-            print(f"{k:22s} {prec}  {'pass' if r.passed else 'FAIL'}  {r.survived}/{r.frames} frames, "
-                  f"{r.steps} substeps, {r.wall_s:.1f} s{why}", flush=True)
-            if args.verbose and r.failure:
-                print("    " + r.failure)
+            report(r)
     print()
     print(table(results))
     from taichi_apic.scene.loader import load_scene

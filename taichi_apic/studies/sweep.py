@@ -186,6 +186,9 @@ class Progress:
         self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
         self.what = ""
         self.last = 0.0
+        self.label = "accuracy"
+        self.running = None             # distributed runs: tasks in flight, and configurations failed
+        self.failed = 0
 
     @staticmethod
     def clock(s):
@@ -199,8 +202,9 @@ class Progress:
         ran = self.done - self.start_done
         eta = el / ran * (self.total - self.done) if ran > 0 else float("nan")
         eta_t = self.clock(eta) if math.isfinite(eta) else "?"
-        return (f"accuracy [{'#' * fill}{'.' * (self.width - fill)}] {self.done}/{self.total} {100 * frac:3.0f}%"
-                f"  {self.clock(el)} elapsed, ~{eta_t} left  {self.what}{extra}")
+        counts = "" if self.running is None else f" ({self.running} running, {self.failed} failed)"
+        return (f"{self.label} [{'#' * fill}{'.' * (self.width - fill)}] {self.done}/{self.total} {100 * frac:3.0f}%"
+                f"{counts}  {self.clock(el)} elapsed, ~{eta_t} left  {self.what}{extra}")
 
     def update(self, what=None, extra="", force=False):
         if what is not None:
@@ -289,7 +293,8 @@ class _FluidProbe:
 
 class Runner:
     """Runs configurations one after another in this process, reusing a Simulation when
-    only run-time knobs change, and appends each result to ``csv_path``."""
+    only run-time knobs change, and appends each result to ``csv_path`` (None: returns the
+    rows only, as a Dask worker does, whose client writes them)."""
 
     def __init__(self, csv_path, repeats=3, stages=True, progress=None, max_repeat_s=60.0, log=None,
                  min_total_s=1.0):
@@ -466,7 +471,8 @@ class Runner:
         except OSError:  # pragma: no cover
             pass
         row["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-        append_row(self.csv_path, row)
+        if self.csv_path is not None:
+            append_row(self.csv_path, row)
         return row
 
     def _stage_run(self, e, frames, what):
@@ -528,15 +534,8 @@ def order_for_reuse(configs):
     return [c for ck in order for c in groups[ck]]
 
 
-def run_sweep(configs, out_dir, resume=True, retry_failed=False, repeats=3, stages=True, progress=True,
-              max_sims=None, stream=None):
-    """Run every configuration not yet in ``out_dir/results.csv``.
-
-    Returns a dict: ``ran`` (keys run now), ``skipped`` (keys found done), ``remaining``
-    (keys left when ``max_sims`` Simulations were built and the run stopped early).
-    """
-    os.makedirs(out_dir, exist_ok=True)
-    path = os.path.join(out_dir, "results.csv")
+def pending(configs, path, resume=True, retry_failed=False):
+    """(configurations to run, in reuse order; keys already done; distinct keys in all)."""
     existing = {r["key"]: r for r in read_results(path)}
     todo, skipped, seen = [], [], set()
     for c in configs:
@@ -549,8 +548,32 @@ def run_sweep(configs, out_dir, resume=True, retry_failed=False, repeats=3, stag
             skipped.append(key)
         else:
             todo.append(c)
-    todo = order_for_reuse(todo)
-    prog = Progress(len(seen), done=len(skipped), stream=stream, enabled=progress)
+    return order_for_reuse(todo), skipped, len(seen)
+
+
+def compile_groups(configs):
+    """Runs of consecutive configurations (in ``order_for_reuse`` order) that share a compile
+    key: one Simulation serves each run, so a run is the unit of distributed work."""
+    groups = []
+    for c in configs:
+        if groups and compile_key(groups[-1][-1]) == compile_key(c):
+            groups[-1].append(c)
+        else:
+            groups.append([c])
+    return groups
+
+
+def run_sweep(configs, out_dir, resume=True, retry_failed=False, repeats=3, stages=True, progress=True,
+              max_sims=None, stream=None):
+    """Run every configuration not yet in ``out_dir/results.csv``.
+
+    Returns a dict: ``ran`` (keys run now), ``skipped`` (keys found done), ``remaining``
+    (keys left when ``max_sims`` Simulations were built and the run stopped early).
+    """
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, "results.csv")
+    todo, skipped, total = pending(configs, path, resume, retry_failed)
+    prog = Progress(total, done=len(skipped), stream=stream, enabled=progress)
     runner = Runner(path, repeats=repeats, stages=stages, progress=prog if progress else None)
     ran = []
     remaining = []
@@ -581,6 +604,26 @@ def retime(configs, out_dir, rounds=3, progress=True, stream=None, cases_per_pro
 
     Returns the cases left when ``cases_per_process`` cases were done (the caller restarts)."""
     path = os.path.join(out_dir, "results.csv")
+    by_case, rows = retimable(configs, path, rounds)
+    cases = list(by_case)
+    total = sum(len(v) for v in by_case.values())
+    prog = Progress(total, stream=stream, enabled=progress)
+    prog.t0 = time.perf_counter()
+    for ci, name in enumerate(cases):
+        if cases_per_process is not None and ci >= cases_per_process:
+            prog.close()
+            return cases[ci:]
+        cfgs = list(by_case[name].values())
+        est = {config_key(c): num(rows[config_key(c)], "wall_s") for c in cfgs}
+        samples = retime_case(cfgs, est, rounds, prog if progress else None)
+        apply_retime(path, samples, rounds)
+    prog.close()
+    return []
+
+
+def retimable(configs, path, rounds):
+    """Per case, the configurations of results.csv not yet re-timed with ``rounds`` rounds:
+    {case: {key: config}}, and the rows by key."""
     tag = f"interleaved x{rounds}"
     rows = {r["key"]: r for r in read_results(path)}
     by_case = {}
@@ -589,58 +632,63 @@ def retime(configs, out_dir, rounds=3, progress=True, stream=None, cases_per_pro
         r = rows.get(k)
         if r is not None and r.get("status") == "ok" and r.get("timing") != tag:
             by_case.setdefault(c["case"], {})[k] = c
-    cases = list(by_case)
-    total = sum(len(v) for v in by_case.values())
-    prog = Progress(total, stream=stream, enabled=progress)
-    prog.t0 = time.perf_counter()
+    return by_case, rows
+
+
+def retime_case(cfgs, est, rounds, prog=None):
+    """The interleaved timing of one case's configurations in this process: every Simulation
+    built first, then ``rounds`` rounds each running every configuration once (short ones
+    several times, averaged; ``est``: key -> the sequential wall time).  Returns key ->
+    [(wall, cpu)] per round."""
     import taichi as ti
-    for ci, name in enumerate(cases):
-        if cases_per_process is not None and ci >= cases_per_process:
-            prog.close()
-            return cases[ci:]
-        cfgs = order_for_reuse(list(by_case[name].values()))
-        runner = Runner(path, repeats=1, stages=False, progress=prog if progress else None)
-        entries = {}
+    cfgs = order_for_reuse(cfgs)
+    runner = Runner(None, repeats=1, stages=False, progress=prog)
+    entries = {}
+    for c in cfgs:
+        ck = compile_key(c)
+        if ck in entries:
+            continue
+        case = CASES[c["case"]]
+        if prog is not None:
+            prog.update(what=f"{c['case']}: compiling {len(entries) + 1}", force=True)
+        e = runner._build(case, case.knobs(c), ck)
+        runner._set_runtime(e, case, case.knobs(c))
+        e.compile_first = runner._warm_up(e, 1)
+        entries[ck] = e
+    samples = {config_key(c): [] for c in cfgs}
+    for rnd in range(rounds):
         for c in cfgs:
-            ck = compile_key(c)
-            if ck in entries:
-                continue
+            key = config_key(c)
             case = CASES[c["case"]]
-            prog.update(what=f"{name}: compiling {len(entries) + 1}", force=True)
-            e = runner._build(case, case.knobs(c), ck)
-            runner._set_runtime(e, case, case.knobs(c))
-            e.compile_first = runner._warm_up(e, 1)
-            entries[ck] = e
-        samples = {config_key(c): [] for c in cfgs}
-        est = {config_key(c): max(num(rows[config_key(c)], "wall_s"), 1e-3) for c in cfgs}
-        for rnd in range(rounds):
-            for c in cfgs:
-                key = config_key(c)
-                case = CASES[c["case"]]
-                e = entries[compile_key(c)]
-                scene = runner._set_runtime(e, case, case.knobs(c))
-                n = max(1, min(10, int(0.3 / est[key])))
-                runs = [runner._run_frames(e, scene.time.frames, what=f"round {rnd + 1}/{rounds} {key}")
-                        for _ in range(n)]
-                samples[key].append((sum(x["wall"] for x in runs) / n, sum(x["cpu"] for x in runs) / n))
-                if rnd == rounds - 1:
-                    prog.step(key)
-        all_rows = read_results(path)
-        for r in all_rows:
-            sm = samples.get(r["key"])
-            if not sm:
-                continue
-            walls = sorted(w for w, _ in sm)
-            cpus = sorted(c for _, c in sm)
-            if r.get("timing", "") == "":
-                r["seq_wall_s"], r["seq_cpu_s"] = r.get("wall_s", ""), r.get("cpu_s", "")
-            med = _median(walls)
-            steps = max(num(r, "steps"), 1.0)
-            r.update(wall_s=_csv_text(med), wall_min_s=_csv_text(walls[0]), wall_max_s=_csv_text(walls[-1]),
-                     cpu_s=_csv_text(_median(cpus)), repeats=str(rounds), timing=tag,
-                     us_per_step=_csv_text(1e6 * med / steps))
-        write_rows_atomic(path, all_rows)
-        del entries
-        ti.sync()
-    prog.close()
-    return []
+            e = entries[compile_key(c)]
+            scene = runner._set_runtime(e, case, case.knobs(c))
+            n = max(1, min(10, int(0.3 / max(est.get(key, 1e-3), 1e-3))))
+            runs = [runner._run_frames(e, scene.time.frames, what=f"round {rnd + 1}/{rounds} {key}")
+                    for _ in range(n)]
+            samples[key].append((sum(x["wall"] for x in runs) / n, sum(x["cpu"] for x in runs) / n))
+            if rnd == rounds - 1 and prog is not None:
+                prog.step(key)
+    del entries
+    ti.sync()
+    return samples
+
+
+def apply_retime(path, samples, rounds):
+    """Write re-timed medians into results.csv (atomically); the sequential ones move to
+    seq_wall_s / seq_cpu_s, ``timing`` records the method."""
+    tag = f"interleaved x{rounds}"
+    all_rows = read_results(path)
+    for r in all_rows:
+        sm = samples.get(r["key"])
+        if not sm:
+            continue
+        walls = sorted(w for w, _ in sm)
+        cpus = sorted(c for _, c in sm)
+        if r.get("timing", "") == "":
+            r["seq_wall_s"], r["seq_cpu_s"] = r.get("wall_s", ""), r.get("cpu_s", "")
+        med = _median(walls)
+        steps = max(num(r, "steps"), 1.0)
+        r.update(wall_s=_csv_text(med), wall_min_s=_csv_text(walls[0]), wall_max_s=_csv_text(walls[-1]),
+                 cpu_s=_csv_text(_median(cpus)), repeats=str(rounds), timing=tag,
+                 us_per_step=_csv_text(1e6 * med / steps))
+    write_rows_atomic(path, all_rows)
