@@ -32,6 +32,7 @@ EXTRA_COMMANDS = [
     ("compare", "taichi_apic.compare", "run variants of one scene side by side (solvers, transfers)"),
     ("study", "taichi_apic.study", "sweeps: accuracy against cost, stability of hard cases"),
     ("schema", "taichi_apic.scene.keys", "print the scene-file reference (--markdown) or its JSON Schema (--json)"),
+    ("sweep", "taichi_apic.scene_sweep", "accuracy against cost of any scene: the product of --set KEY=V1,V2,... values"),
 ]
 
 

@@ -180,17 +180,25 @@ def run(args) -> int:
     return 0
 
 
-def run_variant(name, label, scene, out, quiet):
+def run_variant(name, label, scene, out, quiet, images=True, guard=False, diagnostics_csv=None):
+    """Run one variant with a recording observer; returns its rows, timings and status.
+
+    ``images``: write ``out/frames/*.png`` (compare needs them).  ``guard``: put the run guard
+    (``guard.Guard``) before the recorder, so a blow-up stops the run there and ``status`` is
+    the guard's one-line diagnosis (``failure`` too).  ``diagnostics_csv``: a path that gets
+    every frame's diagnostics row (``outputs.DiagnosticsCSV``).  ``cpu`` in the result: the
+    process CPU seconds of the steps, measured as ``wall`` is (compile time taken out)."""
     from taichi_apic.render.writer import write_png_atomic
     from taichi_apic.simulation import Simulation
     from taichi_apic.outputs import FrameRenderer, Notices
     from taichi_apic.validation import DamBreak
-    os.makedirs(os.path.join(out, "frames"), exist_ok=True)
+    os.makedirs(os.path.join(out, "frames") if images else out, exist_ok=True)
     sim = Simulation(scene)
-    renderer = FrameRenderer(scene, sim.capacity)
+    renderer = FrameRenderer(scene, sim.capacity) if images else None
     dam = DamBreak.of(scene)
     rows = []
     wall = 0.0
+    cpu = 0.0
 
     import sys
 
@@ -199,18 +207,26 @@ def run_variant(name, label, scene, out, quiet):
 
     tty = sys.stdout.isatty() and not quiet
     frame_walls = []
+    frame_cpus = []
+    diag = None
+    if diagnostics_csv is not None:
+        from taichi_apic.outputs import DiagnosticsCSV
+        diag = DiagnosticsCSV(diagnostics_csv)
 
     class Recorder:
         """Observer: metrics, frame image and timing of every frame; stops at non-finite values."""
 
         def before_frame(self, sim):
             self.t0 = time.perf_counter()
+            self.c0 = time.process_time()
 
         def computed(self, sim):
-            nonlocal wall
+            nonlocal wall, cpu
             ti.sync()
             frame_walls.append(time.perf_counter() - self.t0)
+            frame_cpus.append(time.process_time() - self.c0)
             wall += frame_walls[-1]
+            cpu += frame_cpus[-1]
 
         def frame(self, sim, d):
             parts = sim.particles()
@@ -220,27 +236,44 @@ def run_variant(name, label, scene, out, quiet):
                          "max_divergence": d["max_divergence"] if d["max_divergence"] != "" else float("nan"),
                          "front_Z": dam.front(x) if dam else float("nan"),
                          "height_H": dam.column_height(x) if dam else float("nan")})
-            write_png_atomic(os.path.join(out, "frames", f"{sim.frame:05d}.png"), renderer.render(parts))
+            if diag is not None:
+                diag.write(d)
+            if images:
+                write_png_atomic(os.path.join(out, "frames", f"{sim.frame:05d}.png"), renderer.render(parts))
             if d["nonfinite"]:
                 return Stop(f"non-finite values at frame {sim.frame}")
             if tty and sim.frame > 0:
                 print(f"   frame {sim.frame}/{scene.time.frames}  wall {wall:.1f} s", end="\r", flush=True)
             return None
 
-    end = sim.run([Notices(), Recorder()])
+    observers = [Notices(), Recorder()]
+    if guard:
+        from taichi_apic.guard import Guard
+        observers.insert(1, Guard(sim))
+    try:
+        end = sim.run(observers)
+    finally:
+        if diag is not None:
+            diag.close()
     status = "ok" if end.stop is None else end.stop.reason
+    failure = None
+    if end.stop is not None and end.stop.reason == "guard":
+        failure = status = end.stop.failure.message(scene.source)
     if tty:
         print()
     # the first frame includes compiling the kernels: time it apart
     steady = frame_walls[1:] or frame_walls
-    compile_s = max(0.0, frame_walls[0] - float(np.median(steady)))
+    compile_s = max(0.0, frame_walls[0] - float(np.median(steady))) if frame_walls else 0.0
+    steady_cpu = frame_cpus[1:] or frame_cpus
+    compile_cpu = max(0.0, frame_cpus[0] - float(np.median(steady_cpu))) if frame_cpus else 0.0
     with open(os.path.join(out, "metrics.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
         w.writeheader()
         for r in rows:
             w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in r.items()})
-    return {"name": name, "label": label, "scene": scene, "rows": rows, "frames": rows[-1]["frame"],
-            "wall": wall - compile_s, "compile": compile_s, "status": status, "dam": dam, "n": sim.n_particles}
+    return {"name": name, "label": label, "scene": scene, "rows": rows, "frames": rows[-1]["frame"] if rows else 0,
+            "wall": wall - compile_s, "compile": compile_s, "status": status, "dam": dam, "n": sim.n_particles,
+            "cpu": cpu - compile_cpu, "failure": failure}
 
 
 def summarize(r):

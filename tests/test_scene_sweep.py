@@ -1,0 +1,155 @@
+"""`taichi-apic sweep`: the product of --set values over any scene key, checked before anything
+runs; per-variant files, summary.csv / summary.md / pareto.png written by the client, resume,
+a blow-up recorded with the guard's diagnosis, and the same rows serially and on Dask workers."""
+import csv
+import os
+import subprocess
+import sys
+
+from taichi_apic.cli import main
+from taichi_apic.scene.loader import tomllib
+from taichi_apic.scene_sweep import TIMING, build_variants, parse_sets
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DISK = os.path.join(ROOT, "scenes", "rotating_disk_2d.toml")
+
+
+def _base():
+    with open(DISK, "rb") as f:
+        return tomllib.load(f)
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_the_product_of_the_values_and_the_variant_names():
+    sets = parse_sets(["transfer=pic,flip0.95", "domain.resolution=24,32", "bodies[0].ppc=4",
+                       "materials.rubber.color=\"#ff0000\",#00ff00"])
+    vs = build_variants(_base(), sets, frames=3)
+    assert [n for n, _v, _d in vs] == [
+        "transfer=pic__domain.resolution=24__bodies_0_.ppc=4__materials.rubber.color=_ff0000",
+        "transfer=pic__domain.resolution=24__bodies_0_.ppc=4__materials.rubber.color=_00ff00",
+        "transfer=pic__domain.resolution=32__bodies_0_.ppc=4__materials.rubber.color=_ff0000",
+        "transfer=pic__domain.resolution=32__bodies_0_.ppc=4__materials.rubber.color=_00ff00",
+        "transfer=flip0.95__domain.resolution=24__bodies_0_.ppc=4__materials.rubber.color=_ff0000",
+        "transfer=flip0.95__domain.resolution=24__bodies_0_.ppc=4__materials.rubber.color=_00ff00",
+        "transfer=flip0.95__domain.resolution=32__bodies_0_.ppc=4__materials.rubber.color=_ff0000",
+        "transfer=flip0.95__domain.resolution=32__bodies_0_.ppc=4__materials.rubber.color=_00ff00"]
+    name, values, d = vs[6]
+    assert values == {"transfer": "flip0.95", "domain.resolution": "32", "bodies[0].ppc": "4",
+                      "materials.rubber.color": "\"#ff0000\""}
+    assert d["transfer"] == {"scheme": "flip", "flip_alpha": 0.95} and d["domain"]["resolution"] == 32
+    assert d["bodies"][0]["ppc"] == 4 and d["materials"]["rubber"]["color"] == "#ff0000"
+    assert vs[1][2]["materials"]["rubber"]["color"] == "#00ff00"          # a bare word is a string
+    assert d["time"]["frames"] == 3 and d["output"] == {"video": "none"}
+    assert "flip_alpha" not in vs[0][2]["transfer"]
+    # a missing table is created; TOML values keep their type
+    (_n, _v, d), = build_variants(_base(), parse_sets(["pressure.tol=1e-6", "time.clamp_dt=true"]))
+    assert d["pressure"] == {"tol": 1e-6} and d["time"]["clamp_dt"] is True
+    assert build_variants(_base(), [])[0][0] == "base"
+
+
+def test_a_bad_value_is_refused_before_anything_runs(tmp_path, capsys):
+    out = tmp_path / "sw"
+    assert main(["sweep", DISK, "--set", "time.cfl=0.5,-1", "--set", "domain.resolution=24",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(f"variant time.cfl=-1 domain.resolution=24: {DISK}: time.cfl: "), err
+    assert not out.exists()
+
+
+def test_a_bad_path_is_refused(tmp_path, capsys):
+    out = tmp_path / "sw"
+    for opt, says in [("bodies[3].ppc=4", "--set bodies[3].ppc=4: bodies[3] does not exist: the scene's bodies "
+                                          "has 1 entry; allowed: indices 0..0"),
+                      ("domain.resolution.x=1", "--set domain.resolution.x=1: domain.resolution is a number, "
+                                                "not a table"),
+                      ("colliders[0].radius=1", "--set colliders[0].radius=1: colliders does not exist"),
+                      ("time.cfl", "--set: 'time.cfl' is not KEY=V1,V2,..."),
+                      ("transfer=pic,flop", "--set transfer=pic,flop: 'flop' is not a transfer")]:
+        assert main(["sweep", DISK, "--set", opt, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(says), (opt, err)
+    assert main(["sweep", DISK, "--metric", "speed", "--out", str(out)]) == 2
+    assert capsys.readouterr().err.startswith("--metric: 'speed' is not a metric; allowed: energy_kept,")
+    assert not out.exists()
+
+
+def test_summary_blowup_and_resume(tmp_path, capsys):
+    """FLIP with CFL 1 on a nearly incompressible disk: wave_cfl 1 blows up in the first frame
+    (the guard's energy check), wave_cfl 0.3 runs; the blow-up is a row, not the end of the sweep."""
+    out = tmp_path / "sw"
+    argv = ["sweep", DISK, "--set", "time.wave_cfl=0.3,1.0", "--set", "transfer=flip",
+            "--set", "materials.rubber.nu=0.49", "--set", "time.cfl=1.0", "--set", "domain.resolution=24",
+            "--frames", "3", "--out", str(out)]
+    assert main(argv) == 0
+    cap = capsys.readouterr()
+    names = ["time.wave_cfl=0.3__transfer=flip__materials.rubber.nu=0.49__time.cfl=1.0__domain.resolution=24",
+             "time.wave_cfl=1.0__transfer=flip__materials.rubber.nu=0.49__time.cfl=1.0__domain.resolution=24"]
+    progress = [ln for ln in cap.err.splitlines() if ln.startswith("sweep [")]
+    assert len(progress) == 2 and progress[1].startswith("sweep [2/2]") and "(1 failed," in progress[1]
+    rows = _rows(out / "summary.csv")
+    assert [r["variant"] for r in rows] == names
+    ok, bad = rows
+    assert ok["status"] == "ok" and ok["time.wave_cfl"] == "0.3" and ok["transfer"] == "flip"
+    assert ok["frames"] == "3" and ok["particles"] == "448" and float(ok["wall_s"]) > 0 and float(ok["cpu_s"]) > 0
+    assert abs(float(ok["mass_drift"])) < 1e-6 and 0 < float(ok["KE_end_over_max"]) <= 1
+    assert bad["status"].startswith(f"{DISK}: frame 1 (t = 0.04167 s): guard check 'energy' failed: ")
+    assert "\n" not in bad["status"] and bad["frames"] == "0"
+    v_ok, v_bad = out / "variants" / names[0], out / "variants" / names[1]
+    assert [r["frame"] for r in _rows(v_ok / "diagnostics.csv")] == ["0", "1", "2", "3"]
+    assert [r["frame"] for r in _rows(v_bad / "diagnostics.csv")] == ["0"]       # the failed frame is not kept
+    assert (v_ok / "scene.toml").exists() and not (v_ok / "frames").exists()
+    md = (out / "summary.md").read_text()
+    lines = md.splitlines()
+    assert lines[0] == ("| time.wave_cfl | transfer | materials.rubber.nu | time.cfl | domain.resolution | status | "
+                        "particles | wall s | CPU s | wall s / sim s | energy_kept | angular_momentum_kept | "
+                        "volume_drift | Pareto |")
+    assert lines[2].startswith("| 0.3 | flip | 0.49 | 1.0 | 24 | ok | 448 |") and lines[2].endswith("| ◆ |")
+    assert lines[3].startswith("| 1.0 | flip | 0.49 | 1.0 | 24 | failed [1] |")
+    assert f"[1] {bad['status']}" in lines
+    assert (out / "pareto.png").stat().st_size > 0
+    assert not [p for p in os.listdir(out) if ".tmp" in p]
+    # a rerun skips both; deleting a row reruns only that variant
+    before = (out / "summary.csv").read_bytes()
+    assert main(argv) == 0
+    cap = capsys.readouterr()
+    assert "2 of 2 variants already in" in cap.err and "sweep [" not in cap.err
+    assert (out / "summary.csv").read_bytes() == before
+    with open(out / "summary.csv", newline="") as f:
+        text = f.read().splitlines(keepends=True)
+    (out / "summary.csv").write_text("".join(l for l in text if not l.startswith(names[0])))
+    assert main(argv) == 0
+    cap = capsys.readouterr()
+    progress = [ln for ln in cap.err.splitlines() if ln.startswith("sweep [")]
+    assert len(progress) == 1 and progress[0].startswith("sweep [2/2] time.wave_cfl=0.3 "), progress
+    again = _rows(out / "summary.csv")
+    assert [r["variant"] for r in again] == names and again[1] == bad
+    assert {k: v for k, v in again[0].items() if k not in TIMING} == {k: v for k, v in ok.items() if k not in TIMING}
+
+
+def _sweep(out, *extra):
+    argv = ["sweep", DISK, "--set", "transfer=pic,apic", "--set", "domain.resolution=24", "--frames", "3",
+            "--threads", "1", "--out", str(out), "--quiet", *extra]
+    code = f"import sys; from taichi_apic.cli import main; sys.exit(main({argv!r}))"
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return _rows(os.path.join(out, "summary.csv"))
+
+
+def test_serial_and_dask_workers_give_the_same_rows(tmp_path):
+    serial = _sweep(tmp_path / "serial")
+    dask = _sweep(tmp_path / "dask", "--workers", "2", "--images")
+    assert [r["variant"] for r in dask] == ["transfer=pic__domain.resolution=24", "transfer=apic__domain.resolution=24"]
+
+    def strip(rows):
+        return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+    assert strip(dask) == strip(serial)
+    assert all(r["status"] == "ok" for r in dask)
+    frames = tmp_path / "dask" / "variants" / "transfer=apic__domain.resolution=24" / "frames"
+    assert sorted(os.listdir(frames)) == [f"{i:05d}.png" for i in range(4)]      # written by the client
+    assert (tmp_path / "serial" / "variants" / "transfer=apic__domain.resolution=24" / "diagnostics.csv").read_text() \
+        .splitlines()[1:] != []
