@@ -53,6 +53,7 @@ METRICS = {
     "front_rms": ("front_rms", lambda v: v),
     "height_rms": ("height_rms", lambda v: v),
 }
+UNITS = {"volume_drift": " (%)", "volume_drift_pct": " (%)", "max_divergence": " (1/s)"}
 METRIC_KEYS = ["KE_end_over_max", "L_end_over_start", "volume_drift_pct", "mass_drift", "max_divergence",
                "front_rms", "front_points", "height_rms", "height_points"]
 TIMING = ["wall_s", "cpu_s", "wall_per_sim_s", "compile_s"]
@@ -389,7 +390,8 @@ def _g(v, spec=".4g"):
 
 
 def write_markdown(path, rows, keys, metrics, front):
-    head = list(keys) + ["status", "particles", "wall s", "CPU s", "wall s / sim s"] + list(metrics) + ["Pareto"]
+    head = (list(keys) + ["status", "particles", "wall s", "CPU s", "wall s / sim s"]
+            + [m + UNITS.get(m, "") for m in metrics] + ["Pareto"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     notes = []
     for i, r in enumerate(rows):
@@ -418,7 +420,7 @@ def write_markdown(path, rows, keys, metrics, front):
     return text
 
 
-def write_plot(path, rows, labels, metric, front):
+def write_plot(path, rows, labels, metric, front, title=None):
     """``pareto.png``: the first metric's error against wall time; None, or why it was skipped."""
     try:
         import matplotlib
@@ -442,10 +444,18 @@ def write_plot(path, rows, labels, metric, front):
                 label="Pareto front", zorder=2)
         ax.scatter([x for x, _ in fx], [y for _, y in fx], facecolors="none", edgecolors="#b03030", s=90, zorder=4)
         ax.legend(loc="best", fontsize=8)
-    if all(x > 0 for _, x, _ in pts):
-        ax.set_xscale("log")
-    if all(y > 0 for _, _, y in pts):
-        ax.set_yscale("log")
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+    plain = FuncFormatter(lambda v, _pos: f"{v:.3g}")
+    for axis, vals in ((ax.xaxis, [x for _, x, _ in pts]), (ax.yaxis, [y for _, _, y in pts])):
+        if min(vals) > 0:
+            (ax.set_xscale if axis is ax.xaxis else ax.set_yscale)("log")
+            narrow = max(vals) < 10 * min(vals)         # within a decade: label 2, 3, 5 x 10^k plainly
+            axis.set_minor_locator(LogLocator(subs=(2.0, 3.0, 5.0)))
+            axis.set_minor_formatter(plain if narrow else NullFormatter())
+            axis.set_major_formatter(plain)
+    ax.margins(x=0.25, y=0.15)
+    if title:
+        ax.set_title(title, fontsize=9)
     ax.set_xlabel("wall time of the steps (s)")
     ax.set_ylabel(f"{metric} error")
     ax.grid(True, which="both", alpha=0.3)
@@ -496,7 +506,12 @@ def run(args) -> int:
             raise UsageError(f"variant {label_of(values)}: {e}") from None
     arch = args.arch or scenes[0].output.arch
     out = args.out or os.path.join("out", f"sweep_{base_scene.name}")
-    os.makedirs(out, exist_ok=True)
+    try:
+        os.makedirs(os.path.join(out, "variants"), exist_ok=True)
+        probe = tempfile.NamedTemporaryFile(dir=out, prefix=".write_test.", delete=True)
+        probe.close()
+    except OSError as e:
+        raise UsageError(f"--out: cannot write to {out} ({e.strerror or e}); allowed: a writable folder") from None
     path = os.path.join(out, "summary.csv")
     columns = ["variant"] + keys + HEAD[1:] + TAIL
 
@@ -545,6 +560,32 @@ def run(args) -> int:
             print(f"sweep [{done}/{total}] {label_of(values)}: {what}{wall}  ({failed} failed, "
                   f"{time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
 
+    try:
+        _run_todo(args, variants, todo, arch, finished)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: {done} of {total} variants are in {path}; the same command continues "
+              f"from there", file=sys.stderr)
+        return 130
+
+    rows = [by_name[n] for n in order]
+    labels = [", ".join(v.values()) or n for n, v, _d in variants]
+    front = front_of(rows, metrics[0])
+    text = write_markdown(os.path.join(out, "summary.md"), rows, keys, metrics, front)
+    note = write_plot(os.path.join(out, "pareto.png"), rows, labels, metrics[0], front,
+                      title=f"{base_scene.name}: {metrics[0]} error against cost, {total} variants"
+                      + (f"\npoints: {', '.join(keys)}" if keys else ""))
+    if not quiet:
+        print(text)
+        print(f"wrote {out}/summary.csv, summary.md" + ("" if note else ", pareto.png")
+              + f", variants/ ({total} variants, {sum(r.get('status') != 'ok' for r in rows)} failed)")
+        if note:
+            print(f"note: {note}")
+    return 0
+
+
+def _run_todo(args, variants, todo, arch, finished):
+    """Run the variants ``todo`` (indices) serially or on the Dask cluster asked for; ``finished(k, result
+    or exception)`` as each ends."""
     from taichi_apic.studies.accuracy import cluster_of
     cluster = cluster_of(args) if todo else None
     if cluster is not None:
@@ -563,16 +604,3 @@ def run(args) -> int:
             except Exception as e:      # recorded, as a failed task on a worker is; the others go on
                 res = e
             finished(k, res)
-
-    rows = [by_name[n] for n in order]
-    labels = [", ".join(f"{k}={t}" for k, t in v.items()) or n for n, v, _d in variants]
-    front = front_of(rows, metrics[0])
-    text = write_markdown(os.path.join(out, "summary.md"), rows, keys, metrics, front)
-    note = write_plot(os.path.join(out, "pareto.png"), rows, labels, metrics[0], front)
-    if not quiet:
-        print(text)
-        print(f"wrote {out}/summary.csv, summary.md" + ("" if note else ", pareto.png")
-              + f", variants/ ({total} variants, {sum(r.get('status') != 'ok' for r in rows)} failed)")
-        if note:
-            print(f"note: {note}")
-    return 0

@@ -107,7 +107,7 @@ def test_summary_blowup_and_resume(tmp_path, capsys):
     lines = md.splitlines()
     assert lines[0] == ("| time.wave_cfl | transfer | materials.rubber.nu | time.cfl | domain.resolution | status | "
                         "particles | wall s | CPU s | wall s / sim s | energy_kept | angular_momentum_kept | "
-                        "volume_drift | Pareto |")
+                        "volume_drift (%) | Pareto |")
     assert lines[2].startswith("| 0.3 | flip | 0.49 | 1.0 | 24 | ok | 448 |") and lines[2].endswith("| ◆ |")
     assert lines[3].startswith("| 1.0 | flip | 0.49 | 1.0 | 24 | failed [1] |")
     assert f"[1] {bad['status']}" in lines
