@@ -427,8 +427,14 @@ class Guard:
                       f"(up to {st['outside_by']:.3g} m outside [0, size])")
             return self._fail("outside", row, st, detail, st["worst_outside"])
         if self.sim.stopped_early:
-            detail = (f"the adaptive dt collapsed to {self.sim.solver.stable_dt(*self._dt_args()):.3g} s "
-                      f"(max|v| = {st['max_speed']:.3g} m/s), so the frame could not be finished")
+            tm = self.sim.scene.time
+            if tm.dt is not None:
+                from taichi_apic.simulation import MAX_SUBSTEPS
+                detail = (f"the fixed time.dt = {tm.dt:.3g} s needs {math.ceil(1.0 / (tm.fps * tm.dt)):.3g} "
+                          f"substeps per frame, more than the {MAX_SUBSTEPS:.0e} a frame may take")
+            else:
+                detail = (f"the adaptive dt collapsed to {self.sim.solver.stable_dt(*self._dt_args()):.3g} s "
+                          f"(max|v| = {st['max_speed']:.3g} m/s), so the frame could not be finished")
             return self._fail("dt", row, st, detail, st["fastest"])
         if snow:
             idx = st["first_inverted"] if (ev["inverted"] and st["inverted"]) else st["lowest_Jp"]
@@ -531,6 +537,10 @@ class Guard:
             soft = ""
         if check == "outside":
             return steps + soft + " (particles should never leave the box: please report this scene)"
+        if check == "dt" and tm.dt is not None:
+            from taichi_apic.simulation import MAX_SUBSTEPS
+            return (f"a larger time.dt: at least 1 / (fps MAX_SUBSTEPS) = {1.0 / (tm.fps * MAX_SUBSTEPS):.3g} s "
+                    f"(now {tm.dt:.3g} s), or leave time.dt out for the adaptive step")
         if check == "snow":
             # an inversion is a step too long for the deformation (more substeps); a capped
             # hardening is a material the model cannot represent (a smaller xi)

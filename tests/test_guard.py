@@ -97,6 +97,22 @@ def test_collapsed_dt_is_caught(sim):
     assert f is not None and f.check == "dt" and "the adaptive dt collapsed" in f.detail
 
 
+def test_a_fixed_dt_too_small_for_a_frame_is_named():
+    """A fixed time.dt that would take more than MAX_SUBSTEPS substeps per frame: the frame stops
+    at once, and the one line names the fixed dt and the smallest one allowed (1 / (fps 1e6)),
+    not an adaptive collapse."""
+    from taichi_apic.simulation import MAX_SUBSTEPS
+    sc = apply_overrides(load_scene(JELLY), grid=24)
+    sc = replace(sc, time=replace(sc.time, dt=1e-9))
+    s = Simulation(sc)
+    s.advance_frame()
+    assert s.stopped_early and s.last_substeps == 0
+    f = Guard(s).check(s.diagnostics())
+    assert f is not None and f.check == "dt"
+    assert f"the fixed time.dt = 1e-09 s needs {1 / (sc.time.fps * 1e-9):.3g} substeps per frame" in f.detail
+    assert f"at least 1 / (fps MAX_SUBSTEPS) = {1 / (sc.time.fps * MAX_SUBSTEPS):.3g} s" in f.advice
+
+
 def test_a_real_blowup_is_stopped_with_a_diagnosis():
     """A fixed dt five times the wave bound (the loader would refuse it; built directly): the guard
     stops the run within a few frames, before a single non-finite frame would be written."""
