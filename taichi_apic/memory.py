@@ -251,13 +251,6 @@ class Estimate:
         return f"about {format_bytes(self.peak)} at peak: " + ", ".join(bits)
 
 
-def _materials_used(scene):
-    by_name = {m.name: m for m in scene.materials}
-    names = list(dict.fromkeys(b.material for b in scene.bodies))
-    names += [e.material for e in (getattr(scene, "emitters", ()) or ()) if e.material not in names]
-    return [by_name[n] for n in names if n in by_name]
-
-
 def _binned(scene, order: int, cpu: bool) -> bool:
     """Whether the solver takes the binned (atomic-free) CPU P2G: a grid of at least two
     slabs of the minimum width along axis 0 (solvers/binning.py)."""
@@ -288,15 +281,15 @@ def estimate(scene, cpu: Optional[bool] = None) -> Estimate:
     if cpu is None:
         cpu = scene.output.arch == "cpu"
     r = 8 if scene.output.precision == "f64" else 4
-    order = int(getattr(scene.transfer, "order", 2))
-    scheme = scene.transfer.scheme
-    flip = scheme == "flip"
+    plan = effects.plan(scene)          # what the solver will be built from
+    order = plan.order
+    flip = plan.scheme == "flip"
     counts = [body_particles(b, dim, dx, size) for b in scene.bodies]
     n0 = sum(counts)
-    emitters = tuple(getattr(scene, "emitters", ()) or ())
-    cap = float(effects.particle_capacity(scene, int(math.ceil(n0)))) if emitters else n0
+    emitters = plan.emitters
+    cap = float(effects.particle_capacity(plan, int(math.ceil(n0)))) if emitters else n0
     binned = _binned(scene, order, cpu)
-    mats = _materials_used(scene)
+    mats = [plan.materials[k] for k in plan.used]
     models = {m.model for m in mats}
 
     # -- per particle, on the device -----------------------------------------------------
@@ -309,7 +302,7 @@ def estimate(scene, cpu: Optional[bool] = None) -> Estimate:
             state += r                                              # J
         if "snow" in models:
             state += r                                              # J_p
-        if scheme == "rpic" and any(m.model == "water" and m.viscosity > 0 for m in mats):
+        if plan.scheme == "rpic" and any(m.model == "water" and m.viscosity > 0 for m in mats):
             state += dim * dim * r                                  # grad v (RPIC, viscous water)
         stress = dim * dim * r if (binned and dim == 3 and uses_F) else 0
     else:
@@ -343,8 +336,7 @@ def estimate(scene, cpu: Optional[bool] = None) -> Estimate:
             per_face += r
         if viscous:
             per_face += r
-        pr = getattr(scene, "pressure", None)
-        kappa = float(getattr(pr, "volume_correction", 20.0) or 0.0)
+        kappa = plan.pressure.volume_correction
         per_cell = 4 + r + r + 4 + (r if kappa > 0 else 0) + (4 if emitters else 0)
         total_pad, fine_pad = _pressure_cells(cells)
         mg = total_pad * (4 + 8 + 7 * r) + fine_pad * (4 + 40)      # flags, links, 7 rows; labels, sums
@@ -423,8 +415,8 @@ def keys_to_change(scene, est: Estimate) -> str:
     if est.body_particles:
         i = max(range(len(est.body_particles)), key=lambda k: est.body_particles[k])
         keys.append(f"bodies[{i}].ppc ({scene.bodies[i].ppc} now)")
-    if getattr(scene, "emitters", ()):
-        mp = getattr(scene, "max_particles", None)
+    if scene.emitters:
+        mp = scene.max_particles
         keys.append(f"max_particles ({mp if mp is not None else 'unset'} now: a capacity of "
                     f"{_count(est.capacity)})")
     if est.parts.get("renderer", 0) > 0.25 * est.peak:
@@ -436,7 +428,7 @@ def keys_to_change(scene, est: Estimate) -> str:
 def check(scene, est: Estimate, limit: Optional[Limit]):
     """MemoryRefused (one line: the estimate, the memory available, the keys to change) if
     the run cannot fit or its counts exceed Taichi's 32-bit indices; nothing otherwise."""
-    src = getattr(scene, "source", "scene")
+    src = scene.source
     problem = index_problem(scene, est)
     over = limit is not None and est.peak > limit.bytes
     if not (problem or over):
