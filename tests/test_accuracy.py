@@ -195,3 +195,18 @@ def test_viscous_taylor_green_decay_rate_is_4_nu_k2():
     exact = 4.0 * (m.viscosity / m.density) * (math.pi / (hi[0] - lo)) ** 2
     assert 0 < rates[False] < 0.25 * exact, rates          # the grid resolves the vortex
     assert rates[True] - rates[False] == pytest.approx(exact, rel=0.05), (rates, exact)
+
+
+def test_study_time_reads_serial_and_dask_logs(tmp_path):
+    """The report's sentence on how long the study took comes from study.log: the serial
+    runner's restarted processes add up, a Dask run names its workers."""
+    from taichi_apic.studies.findings import _study_time
+    serial = tmp_path / "serial.log"
+    serial.write_text("2026-12-13T10:00:00 pid 1 mode full: ran 40, skipped 0, left 259 in 600.0 s\n"
+                      "2026-12-13T10:30:00 pid 1 mode full: ran 259, skipped 40, left 0 in 1200.5 s\n"
+                      "2026-12-13T11:00:00 pid 1 mode full: re-timed one case, 10 left in 300.0 s\n")
+    assert _study_time(str(serial)) == (1800.5, 300.0, "3 processes")
+    dask = tmp_path / "dask.log"
+    dask.write_text("2026-12-15T07:30:00 pid 2 mode full on 2 Dask workers: ran 299, skipped 0 in 1000.0 s\n"
+                    "2026-12-15T07:50:00 pid 2 mode full on 2 Dask workers: re-timed every case in 900.0 s\n")
+    assert _study_time(str(dask)) == (1000.0, 900.0, "on 2 Dask worker processes")

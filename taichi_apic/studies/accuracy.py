@@ -301,8 +301,12 @@ def run(args) -> int:
                         f"Dask workers: ran {len(res['ran'])}, skipped {len(res['skipped'])} in "
                         f"{time.time() - t0:.1f} s\n")
             if args.retime:
+                t0 = time.time()
                 distributed.retime(cluster, configs, out, rounds=args.retime, progress=not args.quiet,
                                    arch=args.arch, threads=args.threads or 1)
+                with open(log, "a") as f:
+                    f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} pid {os.getpid()} mode {mode} on "
+                            f"{cluster.workers} Dask workers: re-timed every case in {time.time() - t0:.1f} s\n")
     elif not args.report_only:
         from taichi_apic import runtime
         runtime.init(args.arch, "f32", threads=args.threads)

@@ -415,13 +415,20 @@ def q_precision(ix):
 
 # ============================================================================ the report
 def _study_time(log_path):
-    """(seconds of the sweep, seconds of the re-timing, processes) from study.log."""
+    """(seconds of the sweep, seconds of the re-timing, how it ran) from study.log: the serial
+    runner's processes, or the Dask workers."""
     if not log_path or not os.path.exists(log_path):
-        return float("nan"), 0.0, 0
+        return float("nan"), 0.0, "0 processes"
     sweep = again = 0.0
     n = 0
+    workers = None
     with open(log_path) as f:
         for ln in f:
+            if " Dask workers" in ln:
+                try:
+                    workers = int(ln.split(" Dask workers")[0].rsplit(" on ", 1)[1])
+                except (IndexError, ValueError):
+                    pass
             if " in " in ln and ln.rstrip().endswith(" s"):
                 try:
                     sec = float(ln.rsplit(" in ", 1)[1].split()[0])
@@ -432,7 +439,7 @@ def _study_time(log_path):
                     again += sec
                 else:
                     sweep += sec
-    return sweep, again, n
+    return sweep, again, (f"on {workers} Dask worker processes" if workers else f"{n} processes")
 
 
 def method_text(rows):
@@ -496,7 +503,7 @@ def write_report(path, out_dir, rows, plots, configs, mode="full", log_path=None
         + (f", {len(failed)} without a finite result" if failed else "") + "). "
         f"The sweep took {sweep_s / 3600:.2f} h of wall time" + (f" and the re-timing {again_s / 3600:.2f} h"
                                                                   if again_s else "")
-        + f" ({procs} processes, compile included). "
+        + f" ({procs}, compile included). "
         f"Code: {env.get('package', 'the package')}. "
         f"Machine: {env.get('cpu', env['machine'])}, {env['cpus']} CPU threads shared with other jobs, Taichi "
         f"{env['taichi']} on the CPU back end, Python {env['python']}; code at commit {env['commit']}"
