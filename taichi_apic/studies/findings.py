@@ -452,11 +452,13 @@ def method_text(rows):
          "compile (measured apart: first frame minus the same frame compiled) and the measuring between frames. "
          "Time per stage comes from one run of the separate stage kernels with a sync after each."]
     if COST["key"] == "cpu_s":
-        t.append(f"The study ran single-threaded (Taichi CPU threads: {', '.join(threads) or '?'}) on a 2-core "
-                 "machine that three other engineers were using at the same time. Wall time then measures how much "
-                 "of the machine the study got, not the work, so the tables and plots count **CPU time** (process "
-                 "time). For a single-threaded run that is the wall time on an idle core. The CSV keeps the wall "
-                 "times too.")
+        loads = sorted(num(r, "loadavg") for r in rows if math.isfinite(num(r, "loadavg")))
+        load = (f" (the 1-minute load average when a configuration finished: median {_median(loads):.2f}, "
+                f"at most {loads[-1]:.2f}; the CSV's loadavg column)") if loads else ""
+        t.append(f"The study ran single-threaded (Taichi CPU threads: {', '.join(threads) or '?'}) per process on a "
+                 f"machine other jobs could share{load}. Wall time then measures how much of the machine a run "
+                 "got, not the work, so the tables and plots count **CPU time** (process time). For a "
+                 "single-threaded run that is the wall time on an idle core. The CSV keeps the wall times too.")
     if inter:
         tag = inter[0]["timing"]
         t.append(f"The speed of this shared machine drifted over minutes, up to 2x for the same configuration. "
