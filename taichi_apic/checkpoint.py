@@ -10,7 +10,7 @@ Layout (``DIR`` is the run's output folder)::
 
 Each file is a NumPy ``.npz`` (uncompressed) holding
 
-* ``state/<name>``: every field of ``state_fields(solver)``, bit for bit, in storage
+* ``state/<name>``: every field of ``solver.state_fields()``, bit for bit, in storage
   order: particles (x, v, C, m, material, F, J, Jp as the scene has them; with emitters or
   sinks the whole allocated fields plus ``n_active``, the emitted / removed tallies, the
   emitted energy and rate emitters' carried fraction), the max speed
@@ -55,13 +55,6 @@ class CheckpointError(Exception):
     """A checkpoint that cannot be read or does not fit the simulation (one line)."""
 
 
-# --------------------------------------------------------------------------- fields
-def state_fields(solver) -> Dict[str, object]:
-    """name -> Taichi field: all the device state a run carries from frame to frame
-    (the solver contract's ``state_fields``: particles, sources, the solver's own)."""
-    return dict(solver.state_fields())
-
-
 @ti.data_oriented
 class Snapshot:
     """A copy of the state on the device, taken at each frame boundary (``take``).
@@ -73,7 +66,7 @@ class Snapshot:
 
     def __init__(self, sim):
         self.sim = sim
-        self.fields = state_fields(sim.solver)
+        self.fields = sim.solver.state_fields()
         self.names = list(self.fields)
         self.src = [self.fields[k] for k in self.names]
         self.dst = [clone_field(f) for f in self.src]
@@ -170,7 +163,7 @@ def restore(sim, ckpt: Checkpoint) -> List[str]:
     Returns notes (empty when the restore is exact).  The binning state is only used
     when its shape fits (the same CPU thread count); otherwise particles are re-sorted,
     which is correct but changes P2G's summation order (not bit-identical)."""
-    fields = state_fields(sim.solver)
+    fields = sim.solver.state_fields()
     notes = []
     missing = sorted(set(fields) - set(ckpt.arrays))
     extra = sorted(set(ckpt.arrays) - set(fields))

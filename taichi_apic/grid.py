@@ -12,12 +12,21 @@ with offset ``o`` (in cells) sits at ``(I + o) * dx``.
 The transfer module loops over groups with ``ti.static``, so the collocated
 case folds to a single stencil per particle.
 """
-from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Tuple
 
 import taichi as ti
+
+
+@ti.func
+def inside(J, shape: ti.template()):
+    """Is the integer index J inside a grid of ``shape`` (0 <= J < shape on every axis)?"""
+    ok = True
+    for d in ti.static(range(len(shape))):
+        if J[d] < 0 or J[d] >= shape[d]:
+            ok = False
+    return ok
 
 
 @dataclass

@@ -32,6 +32,7 @@ import numpy as np
 import taichi as ti
 
 from taichi_apic.effects import emitter_rate
+from taichi_apic.grid import inside
 
 
 @ti.func
@@ -43,15 +44,6 @@ def hash_u32(x):
     x *= ti.u32(0x846CA68B)
     x ^= x >> ti.u32(16)
     return x
-
-
-@ti.func
-def inside(J, shape: ti.template()):
-    ok = True
-    for d in ti.static(range(len(shape))):
-        if J[d] < 0 or J[d] >= shape[d]:
-            ok = False
-    return ok
 
 
 def _region(r):

@@ -104,3 +104,15 @@ def test_a_killed_client_resumes_from_what_it_wrote(serial, tmp_path):
     same_results(serial, after)
     for k, r in before.items():
         assert after[k] == r                   # written once, never again
+
+
+def test_a_task_that_fails_leaves_rows_with_their_knobs():
+    """A task that fails after its retries still writes one row per configuration, with the
+    configuration's knobs as the serial runner writes them, and the error as its status."""
+    from taichi_apic.studies.distributed import _failed_rows
+    from taichi_apic.studies.sweep import config_key
+    cfg = {"case": "free_fall", "grid": 32, "dt": 5e-4, "transfer": "flip0.95"}
+    (row,) = _failed_rows([cfg], ValueError("no room\nat all"))
+    assert row["key"] == config_key(cfg) and row["case"] == "free_fall"
+    assert (row["grid"], row["dt"], row["transfer"], row["flip_alpha"]) == ("32", "0.0005", "flip0.95", "0.95")
+    assert row["status"] == "error: ValueError: no room at all" and row["error"] != row["error"]   # nan

@@ -90,7 +90,7 @@ import taichi as ti
 
 from taichi_apic.boundary import Collider
 from taichi_apic.effects import particle_capacity
-from taichi_apic.grid import GridLayout
+from taichi_apic.grid import GridLayout, inside
 from taichi_apic.particles import ParticleState
 from taichi_apic.solvers.base import Solver
 from taichi_apic.solvers.pressure import AIR, FLUID, SOLID, PressureSolver
@@ -257,7 +257,7 @@ class FluidSolver(Solver):
     def source_at(self, J):
         """Index of the active nozzle whose inflow boundary cell J is, else -1."""
         k = -1
-        if self.inside(J, self.cells):
+        if inside(J, self.cells):
             e = self.src_cell[J]
             if e >= 0:
                 if self.em_on[e] != 0:
@@ -300,25 +300,17 @@ class FluidSolver(Solver):
         return ti.Vector.unit(self.dim, a, ti.i32)
 
     @ti.func
-    def inside(self, J, shape: ti.template()):
-        ok = True
-        for d in ti.static(range(self.dim)):
-            if J[d] < 0 or J[d] >= shape[d]:
-                ok = False
-        return ok
-
-    @ti.func
     def type_at(self, J):
         """Cell type this step (out of the grid counts as SOLID)."""
         t = SOLID
-        if self.inside(J, self.cells):
+        if inside(J, self.cells):
             t = self.cell_type[J]
         return t
 
     @ti.func
     def static_at(self, J):
         t = SOLID
-        if self.inside(J, self.cells):
+        if inside(J, self.cells):
             t = self.static_type[J]
         return t
 
@@ -481,7 +473,7 @@ class FluidSolver(Solver):
                     for d in ti.static(range(self.dim)):
                         for sg in ti.static((-1, 1)):
                             J = I + sg * self.unit(d)
-                            if self.inside(J, f.shape):
+                            if inside(J, f.shape):
                                 if f.m[J] > 0:
                                     tL = self.static_at(J - self.unit(a))
                                     tR = self.static_at(J)
@@ -630,7 +622,7 @@ class FluidSolver(Solver):
                     for d in ti.static(range(self.dim)):
                         for sg in ti.static((-1, 1)):
                             J = I + sg * self.unit(d)
-                            if self.inside(J, f.shape):
+                            if inside(J, f.shape):
                                 if f.layer[J] < k:
                                     s += f.v[J]
                                     c += 1

@@ -111,14 +111,11 @@ def call(fn, args, arch, threads):
 
 # ---------------------------------------------------------------------------- client side
 def _failed_rows(group, exc):
-    from taichi_apic.studies.sweep import COLUMNS, config_key
-    rows = []
-    for c in group:
-        row = {k: "" for k in COLUMNS}
-        row.update(key=config_key(c), case=c["case"],
-                   status=f"error: {type(exc).__name__}: {' '.join(str(exc).split())[:300]}")
-        rows.append(row)
-    return rows
+    """The rows of a task that failed after its retries: each configuration's knobs, as the
+    serial runner writes them, and the error as its status."""
+    from taichi_apic.studies.sweep import config_row
+    status = f"error: {type(exc).__name__}: {' '.join(str(exc).split())[:300]}"
+    return [dict(config_row(c), status=status, error=float("nan")) for c in group]
 
 
 def each_finished(cluster, tasks, progress=None):

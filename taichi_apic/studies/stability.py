@@ -335,9 +335,8 @@ def _detF_text(r: Result) -> str:
 
 def _transfer_text(r: Result) -> str:
     from taichi_apic.effects import transfer_label
-    if r.token.startswith("flip"):
-        return transfer_label(r.token)
-    return transfer_label(r.token) + (f" (order {r.case.order})" if r.case.order else "")
+    order = f" (order {r.case.order})" if r.case.order and not r.token.startswith("flip") else ""
+    return transfer_label(r.token) + order
 
 
 def _grid(head, rows) -> str:

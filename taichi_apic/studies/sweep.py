@@ -401,14 +401,10 @@ class Runner:
         """Run one configuration; returns its CSV row (a dict)."""
         case = CASES[cfg["case"]]
         k = case.knobs(cfg)
-        r = resolve(cfg)
         key = config_key(cfg)
         ckey = compile_key(cfg)
-        row = {c: "" for c in COLUMNS}
-        row.update({n: fmt_value(r[n]) for n in KNOBS})
-        row.update(key=key, case=case.name, error_label=case.error_label, threads=_threads())
-        scheme, alpha = parse_transfer(k["transfer"])
-        row["flip_alpha"] = "" if alpha is None else fmt_value(alpha)
+        row = config_row(cfg)
+        row["threads"] = _threads()
         what = key.split(":", 1)[1]
         try:
             e = self.entry
@@ -486,6 +482,19 @@ class Runner:
         finally:
             sim.stage_timing = False
             sim.use_fused(True)
+
+
+def config_row(cfg):
+    """A configuration's CSV row before it runs: its key, case, knob values and FLIP fraction,
+    every other column empty (what the runner fills, or what a failed task leaves)."""
+    case = CASES[cfg["case"]]
+    r = resolve(cfg)
+    row = {c: "" for c in COLUMNS}
+    row.update({n: fmt_value(r[n]) for n in KNOBS})
+    row.update(key=config_key(cfg), case=case.name, error_label=case.error_label)
+    _scheme, alpha = parse_transfer(case.knobs(cfg)["transfer"])
+    row["flip_alpha"] = "" if alpha is None else fmt_value(alpha)
+    return row
 
 
 def _median(xs):
