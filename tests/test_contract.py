@@ -88,8 +88,8 @@ def ballistic_scene(frames=6):
 def test_a_third_solver_runs_through_simulation_guard_and_diagnostics():
     """The plan is the solver's own (kick, drift); the run loop, the guard and diagnostics take
     it as they are.  Semi-implicit Euler gives v_y = -g t exactly in every substep, so the
-    momentum is -M g t (to f64 round-off over the substeps), x and the mass are unchanged
-    sideways, and the guard passes every frame."""
+    momentum is -M g t to f64 round-off over the 25 substeps (measured 2e-16 relative; asserted
+    1e-14), nothing moves sideways, the mass is unchanged, and the guard passes every frame."""
     sim = Simulation(ballistic_scene(), solver_cls=Ballistic)
     assert sim.plan.stage_names() == ["kick", "drift"] and [n for n, _ in sim.calls] == ["kick", "drift"]
     assert "kick" in sim.plan.describe()
@@ -102,14 +102,14 @@ def test_a_third_solver_runs_through_simulation_guard_and_diagnostics():
     end = sim.run([Guard(sim), Rows()])
     assert end.status == "done" and end.frames == 6 and len(rows) == 7
     M = rows[0]["mass"]
-    assert M == pytest.approx(sim.n_particles * 1000.0 / 32 ** 2 / 4, rel=1e-12)
+    assert M == pytest.approx(sim.n_particles * 1000.0 / 32 ** 2 / 4, rel=1e-14)
     for r in rows:
-        assert r["momentum_y"] == pytest.approx(-M * G * r["time"], rel=1e-12, abs=1e-12)
+        assert r["momentum_y"] == pytest.approx(-M * G * r["time"], rel=1e-14, abs=1e-14)
         assert r["momentum_x"] == 0.0 and r["mass"] == M and r["nonfinite"] == 0
         assert r["affine_kinetic_energy"] == 0.0 and r["n_particles"] == sim.n_particles
-    assert sim.t == pytest.approx(0.2, abs=1e-12)
+    assert sim.t == pytest.approx(0.2, abs=1e-15)
     v = sim.particles()["v"]
-    assert np.allclose(v[:, 1], -G * sim.t, rtol=1e-12) and np.all(v[:, 0] == 0.0)
+    assert np.allclose(v[:, 1], -G * sim.t, rtol=1e-14, atol=0.0) and np.all(v[:, 0] == 0.0)
 
 
 def test_the_guard_names_a_broken_particle_of_the_third_solver():
