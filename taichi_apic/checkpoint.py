@@ -44,6 +44,7 @@ import numpy as np
 import taichi as ti
 
 from taichi_apic.atomic import write_atomic
+from taichi_apic.hostio import FieldPack
 from taichi_apic.solvers.binning import clone_field
 
 FORMAT = 2          # 2: particle fields named by ParticleState (material, not mat)
@@ -61,7 +62,8 @@ class Snapshot:
 
     The last good frame is always at hand: when the guard stops a run, or Ctrl-C lands
     in the middle of a frame, the checkpoint is written from here.  One kernel copies
-    every field (``copy_from`` per field would compile one copy kernel per field).
+    every field (``copy_from`` per field would compile one copy kernel per field), and one
+    more brings the copies to the host (``FieldPack``).
     """
 
     def __init__(self, sim):
@@ -71,6 +73,7 @@ class Snapshot:
         self.src = [self.fields[k] for k in self.names]
         self.dst = [clone_field(f) for f in self.src]
         self.copies = dict(zip(self.names, self.dst))
+        self.host = FieldPack(self.copies)
         self.clock = None
         self.extra = {}
 
@@ -93,7 +96,7 @@ class Snapshot:
         return None if self.clock is None else self.clock["frame"]
 
     def arrays(self) -> Dict[str, np.ndarray]:
-        return {k: c.to_numpy() for k, c in self.copies.items()}
+        return self.host.to_numpy()
 
 
 # --------------------------------------------------------------------------- files
@@ -171,23 +174,19 @@ def restore(sim, ckpt: Checkpoint) -> List[str]:
         raise CheckpointError(f"{ckpt.path}: holds state {sorted(ckpt.arrays)} but this simulation has "
                               f"{sorted(fields)}; allowed: a checkpoint of the same scene and solver")
     rebin = bool(missing or extra)
-    for k, f in fields.items():
+    pack = FieldPack(fields)
+    for k in fields:
         if k.startswith("bin_"):
-            continue
-        a = ckpt.arrays[k]
-        if tuple(a.shape) != tuple(f.to_numpy().shape):
-            raise CheckpointError(f"{ckpt.path}: state/{k} has shape {a.shape}, the simulation "
-                                  f"{f.to_numpy().shape}; allowed: a checkpoint of the same scene")
-        f.from_numpy(a)
-    for k, f in fields.items():
-        if k.startswith("bin_") and not rebin:
-            if tuple(ckpt.arrays[k].shape) != tuple(f.to_numpy().shape):
-                rebin = True
+            rebin = rebin or tuple(ckpt.arrays[k].shape) != pack.shape(k)
+        elif tuple(ckpt.arrays[k].shape) != pack.shape(k):
+            raise CheckpointError(f"{ckpt.path}: state/{k} has shape {ckpt.arrays[k].shape}, the simulation "
+                                  f"{pack.shape(k)}; allowed: a checkpoint of the same scene")
     if not rebin:
-        for k, f in fields.items():
-            if k.startswith("bin_"):
-                f.from_numpy(ckpt.arrays[k])
-    elif sim.solver.binning is not None:
+        pack.from_numpy({k: ckpt.arrays[k] for k in fields})
+    else:
+        FieldPack({k: f for k, f in fields.items() if not k.startswith("bin_")}).from_numpy(
+            {k: ckpt.arrays[k] for k in fields if not k.startswith("bin_")})
+    if rebin and sim.solver.binning is not None:
         sim.solver.binning.sort()
         notes.append("the CPU thread count differs from the interrupted run's: particles were "
                      "re-sorted, so the continuation is not bit-identical")
@@ -257,7 +256,7 @@ class Checkpointer:
     def due(self, frame: int, last: bool) -> bool:
         return last or frame == 0 or (self.every > 0 and frame % self.every == 0)
 
-    def meta(self, sim, snap: Snapshot) -> dict:
+    def meta(self, sim, snap: Snapshot, arrays: Dict[str, np.ndarray]) -> dict:
         s = sim.solver
         meta = {"format": FORMAT, "clock": snap.clock, "scene_source": self.scene.source,
                 "scene_name": self.scene.name, "arch": self.scene.output.arch, "precision": sim.precision,
@@ -265,14 +264,15 @@ class Checkpointer:
                 "n_particles": int(s.n), "rng": rng_state(), **snap.extra}
         if s.state.dynamic:
             # the snapshot's live count (the solver's may have moved on since)
-            meta["n_active"] = int(snap.copies["n_active"][None])
+            meta["n_active"] = int(arrays["n_active"])
         return meta
 
     def save(self, sim, snap: Snapshot) -> str:
         """Write the snapshot (unless that frame's checkpoint exists already); prune old ones."""
         path = path_for(self.out, snap.frame)
         if not os.path.exists(path):
-            save(path, snap.arrays(), self.meta(sim, snap), self.scene_toml)
+            arrays = snap.arrays()
+            save(path, arrays, self.meta(sim, snap, arrays), self.scene_toml)
         self.saved = path
         found = list_checkpoints(self.out)
         for _, old in found[:-self.keep]:

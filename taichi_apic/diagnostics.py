@@ -28,6 +28,7 @@ import math
 
 import taichi as ti
 
+from taichi_apic.hostio import FieldPack
 from taichi_apic.stencil import BSpline
 
 COLUMNS = ["frame", "time", "dt", "substeps", "mass", "momentum_x", "momentum_y", "momentum_z",
@@ -73,6 +74,9 @@ class Diagnostics:
         self.stencil = BSpline(tr.stencil.order, self.dim, ti.f64) if tr is not None else None
         self.channels = [(tuple(g.offset), tuple(g.components)) for g in tr.layout.groups] if tr is not None else []
         self.dx = float(solver.dx)
+        # the sums are read back together: one copy kernel, not one reader per scalar
+        self.sums = FieldPack({"mass": self.mass, "P": self.P, "L": self.L, "KE": self.KE, "KEa": self.KEa,
+                               "EE": self.EE, "PE": self.PE, "vmax": self.vmax, "bad": self.bad})
 
     @ti.kernel
     def reduce(self):
@@ -146,17 +150,17 @@ class Diagnostics:
 
     def row(self, frame, time, dt, substeps, wall_s):
         self.reduce()
-        P = [float(c) for c in self.P.to_numpy().reshape(-1)] + [0.0] * (3 - self.dim)
-        L = self.L[None]
-        L = float(L[0]) if self.dim == 2 else float(math.sqrt(sum(float(c) ** 2 for c in L)))
-        vmax = float(self.vmax[None])
+        r = self.sums.read()
+        P = [float(c) for c in r["P"]] + [0.0] * (3 - self.dim)
+        L = float(r["L"][0]) if self.dim == 2 else float(math.sqrt(sum(float(c) ** 2 for c in r["L"])))
+        vmax = float(r["vmax"])
         return {"frame": frame, "time": time, "dt": dt, "substeps": substeps,
-                "mass": float(self.mass[None]), "momentum_x": float(P[0]), "momentum_y": float(P[1]),
-                "momentum_z": float(P[2]), "angular_momentum": L,
-                "kinetic_energy": float(self.KE[None]), "affine_kinetic_energy": float(self.KEa[None]),
-                "elastic_energy": float(self.EE[None]),
-                "potential_energy": float(self.PE[None]), "max_speed": vmax,
-                "cfl": vmax * dt / self.s.dx, "nonfinite": int(self.bad[None]), "wall_s": wall_s,
+                "mass": float(r["mass"]), "momentum_x": P[0], "momentum_y": P[1],
+                "momentum_z": P[2], "angular_momentum": L,
+                "kinetic_energy": float(r["KE"]), "affine_kinetic_energy": float(r["KEa"]),
+                "elastic_energy": float(r["EE"]),
+                "potential_energy": float(r["PE"]), "max_speed": vmax,
+                "cfl": vmax * dt / self.s.dx, "nonfinite": int(r["bad"]), "wall_s": wall_s,
                 **self.fluid_columns()}
 
     def fluid_columns(self):
@@ -171,4 +175,4 @@ class Diagnostics:
 
     def angular_momentum_vector(self):
         self.reduce()
-        return [float(c) for c in self.L[None]]
+        return [float(c) for c in self.sums.read()["L"]]

@@ -80,6 +80,8 @@ from typing import Optional
 
 import taichi as ti
 
+from taichi_apic.hostio import FieldPack
+
 CHECKS = ("nonfinite", "outside", "dt", "snow", "plastic", "water", "energy", "energy_budget")
 DEFAULT_ENERGY_JUMP = 0.25
 DEFAULT_ENERGY_BUDGET = 0.25
@@ -130,6 +132,10 @@ class ParticleScan:
         self.n_materials = max(1, len(solver.plan.materials))
         self.n_J_bad = ti.field(ti.i32, self.n_materials)   # water with J <= 0, per material index
         self.lowest_J = ti.field(ti.i32, ())
+        names = ("n_bad", "first_bad", "n_out", "out_max", "worst_out", "v2max", "fastest", "detF", "Jw",
+                 "n_solid", "n_water", "n_inverted", "first_inverted", "n_Jp_bad", "Jp_min", "lowest_Jp",
+                 "n_J_bad", "lowest_J")
+        self.results = FieldPack({k: getattr(self, k) for k in names})   # read back in one copy
 
     @ti.func
     def particle_nonfinite(self, p):
@@ -257,21 +263,22 @@ class ParticleScan:
 
     def run(self) -> dict:
         self.scan()
-        dF, Jw = self.detF[None], self.Jw[None]
-        return {"nonfinite": int(self.n_bad[None]), "first_nonfinite": int(self.first_bad[None]),
-                "outside": int(self.n_out[None]), "outside_by": float(self.out_max[None]),
-                "worst_outside": int(self.worst_out[None]),
-                "max_speed": math.sqrt(float(self.v2max[None])), "fastest": int(self.fastest[None]),
-                "detF_min": float(dF[0]) if self.n_solid[None] else None,
-                "detF_max": float(dF[1]) if self.n_solid[None] else None,
-                "J_min": float(Jw[0]) if self.n_water[None] else None,
-                "J_max": float(Jw[1]) if self.n_water[None] else None,
-                "inverted": int(self.n_inverted[None]), "first_inverted": int(self.first_inverted[None]),
-                "Jp_nonpositive": int(self.n_Jp_bad[None]),
-                "Jp_min": float(self.Jp_min[None]) if self.lowest_Jp[None] < self.n else None,
-                "lowest_Jp": int(self.lowest_Jp[None]),
-                "J_nonpositive": {k: int(c) for k, c in enumerate(self.n_J_bad.to_numpy()) if c},
-                "lowest_J": int(self.lowest_J[None])}
+        r = self.results.read()
+        dF, Jw = r["detF"], r["Jw"]
+        return {"nonfinite": int(r["n_bad"]), "first_nonfinite": int(r["first_bad"]),
+                "outside": int(r["n_out"]), "outside_by": float(r["out_max"]),
+                "worst_outside": int(r["worst_out"]),
+                "max_speed": math.sqrt(float(r["v2max"])), "fastest": int(r["fastest"]),
+                "detF_min": float(dF[0]) if r["n_solid"] else None,
+                "detF_max": float(dF[1]) if r["n_solid"] else None,
+                "J_min": float(Jw[0]) if r["n_water"] else None,
+                "J_max": float(Jw[1]) if r["n_water"] else None,
+                "inverted": int(r["n_inverted"]), "first_inverted": int(r["first_inverted"]),
+                "Jp_nonpositive": int(r["n_Jp_bad"]),
+                "Jp_min": float(r["Jp_min"]) if r["lowest_Jp"] < self.n else None,
+                "lowest_Jp": int(r["lowest_Jp"]),
+                "J_nonpositive": {k: int(c) for k, c in enumerate(r["n_J_bad"]) if c},
+                "lowest_J": int(r["lowest_J"])}
 
 
 @dataclass

@@ -18,6 +18,8 @@ from typing import Dict
 import numpy as np
 import taichi as ti
 
+from taichi_apic.hostio import FieldPack
+
 CORE = ("x", "v", "C", "m", "material")
 OPTIONAL = ("F", "J", "Jp", "grad_v", "P")   # deformation gradient, water's J, snow's J_p, full grad v,
                                              # PolyPIC's higher-mode coefficients
@@ -46,6 +48,12 @@ class ParticleState:
         # plain bools for ti.static (Taichi's frontend takes no ``is not`` in a kernel)
         self.with_F, self.with_J, self.with_Jp, self.with_grad_v = bool(F), bool(J), bool(Jp), bool(grad_v)
         self._all = list(self.fields().values())
+        # host transfers in one kernel each way (Taichi's per-field copies compile one kernel a field)
+        self._state_host = FieldPack(self.state_fields())
+        shown = {k: getattr(self, k) for k in ("x", "v", "material")}
+        if dynamic:
+            shown["n_active"] = self.n_active
+        self._shown_host = FieldPack(shown)
 
     # ---------------------------------------------------------------- what exists
     def has(self, name: str) -> bool:
@@ -93,28 +101,28 @@ class ParticleState:
             out[:n0] = a
             return out
         x = np.clip(np.asarray(seeded.x, np.float64), lo, np.asarray(hi, np.float64))
-        self.x.from_numpy(pad(x, npf))
-        self.v.from_numpy(pad(seeded.v, npf))
-        self.m.from_numpy(pad(seeded.mass, npf))
-        self.material.from_numpy(pad(seeded.material, np.int32))
-        self.C.fill(0)
+        d = self.dim
+        arrays = {"x": pad(x, npf), "v": pad(seeded.v, npf), "m": pad(seeded.mass, npf),
+                  "material": pad(seeded.material, np.int32), "C": np.zeros((n, d, d), npf)}
         if self.grad_v is not None:
-            self.grad_v.fill(0)
+            arrays["grad_v"] = np.zeros((n, d, d), npf)
         if self.P is not None:
-            self.P.fill(0)
+            arrays["P"] = np.zeros((n, d, self.n_poly), npf)
         if self.F is not None:
-            self.F.from_numpy(np.broadcast_to(np.eye(self.dim, dtype=npf), (n, self.dim, self.dim)).copy())
+            arrays["F"] = np.broadcast_to(np.eye(d, dtype=npf), (n, d, d))
         if self.J is not None:
-            self.J.fill(1)
+            arrays["J"] = np.ones(n, npf)
         if self.Jp is not None:
-            self.Jp.fill(1)
+            arrays["Jp"] = np.ones(n, npf)
         if self.dynamic:
-            self.n_active[None] = n0
+            arrays["n_active"] = np.array(n0, np.int32)
+        self._state_host.from_numpy(arrays)
 
     def arrays(self) -> Dict[str, np.ndarray]:
         """The live particles' x, v and material (what renderers and exporters read)."""
-        n = self.count()
-        return {"x": self.x.to_numpy()[:n], "v": self.v.to_numpy()[:n], "material": self.material.to_numpy()[:n]}
+        a = self._shown_host.to_numpy()
+        n = int(a.pop("n_active")) if self.dynamic else self.n
+        return {k: v[:n] for k, v in a.items()}
 
     def copy_from(self, other: "ParticleState"):
         """Take the state of another solver's particles (same scene): every field both have.

@@ -33,6 +33,7 @@ import taichi as ti
 
 from taichi_apic.effects import emitter_rate
 from taichi_apic.grid import inside
+from taichi_apic.hostio import FieldPack
 
 
 @ti.func
@@ -84,6 +85,12 @@ class ParticleSources:
         self.has_nozzles = any(e.set_velocity for e in self.em)
         if self.em:
             self.count_slots()
+        # host reads and writes in one kernel each (not one per field)
+        self._state_host = FieldPack(self.state_fields())
+        counters = {"tally": self.tally, "emitted_energy": self.emitted_energy}
+        if state.dynamic:
+            counters["n_active"] = state.n_active
+        self._counters = FieldPack(counters)
         self.reset()
 
     # ------------------------------------------------------------------ set-up
@@ -138,12 +145,13 @@ class ParticleSources:
             k0 += len(pts)
         f = np.float64 if self.real == ti.f64 else np.float32
         self.slot_x = ti.Vector.field(dim, self.real, k0)
-        self.slot_x.from_numpy(np.concatenate(pts_all).astype(f))
         self.emit_acc = ti.field(ti.f64, len(em))     # 'rate' mode: the fraction of a particle owed
         self.em_on = ti.field(ti.i32, len(em))
         self.em_count = ti.field(ti.i32, len(em))      # particles in the emitter's lattice cells
         self.em_v = ti.Vector.field(dim, self.real, len(em))
-        self.em_v.from_numpy(np.array([e.velocity for e in em], dtype=f).reshape(len(em), dim))
+        FieldPack({"slot_x": self.slot_x, "em_v": self.em_v}).from_numpy(
+            {"slot_x": np.concatenate(pts_all).astype(f),
+             "em_v": np.array([e.velocity for e in em], dtype=f).reshape(len(em), dim)})
         return em
 
     def inflow(self, solid):
@@ -169,10 +177,7 @@ class ParticleSources:
 
     def reset(self):
         """Counters back to zero (with the particles' reload)."""
-        self.tally.fill(0)
-        self.emitted_energy[None] = 0
-        if self.em:
-            self.emit_acc.fill(0)
+        self._state_host.from_numpy({k: np.zeros(self._state_host.shape(k)) for k in self._state_host.by_name})
         self.nozzles_on = True
         self.capacity_warned = False
 
@@ -356,15 +361,17 @@ class ParticleSources:
     def counts(self) -> dict:
         """n_particles, and since frame 0: emitted, removed (by sinks), not_emitted (no room),
         emitted_energy (J, what emitters added: the guard discounts it)."""
-        t = self.tally.to_numpy()
-        return {"n_particles": self.state.count(), "emitted": int(t[0]), "removed": int(t[1]),
-                "not_emitted": int(t[2]), "emitted_energy": float(self.emitted_energy[None])}
+        r = self._counters.read()
+        t = r["tally"]
+        n = int(r["n_active"]) if "n_active" in r else self.state.count()
+        return {"n_particles": n, "emitted": int(t[0]), "removed": int(t[1]),
+                "not_emitted": int(t[2]), "emitted_energy": float(r["emitted_energy"])}
 
     def capacity_notice(self):
         """One line, the first time emission found no room (None otherwise, and after that)."""
         if not self.em or self.capacity_warned:
             return None
-        refused = int(self.tally[2])
+        refused = int(self._counters.read()["tally"][2])
         if refused == 0:
             return None
         self.capacity_warned = True
