@@ -28,6 +28,8 @@ import math
 import numpy as np
 import taichi as ti
 
+from taichi_apic.hostio import FieldPack
+
 
 @ti.func
 def apply_bc(v, n, kind: ti.template(), friction: ti.template()):
@@ -159,8 +161,8 @@ class GridSDFCollider:
         self.phi = ti.field(real, self.nodes)
         self.grad_phi = ti.Vector.field(dim, real, self.nodes)
         np_real = np.float64 if real == ti.f64 else np.float32
-        self.phi.from_numpy(phi.astype(np_real))
-        self.grad_phi.from_numpy(grad.astype(np_real))
+        FieldPack({"phi": self.phi, "grad_phi": self.grad_phi}).from_numpy(
+            {"phi": phi.astype(np_real), "grad_phi": grad.astype(np_real)})
 
     @ti.func
     def sdf_normal(self, x):

@@ -5,8 +5,11 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from tests.util import fresh_taichi  # noqa: E402
 
-# One Taichi program at a time per test process (kernel profiler on, so tests can count launches).
+# One Taichi program at a time per test process; the kernel profiler is on only for the modules
+# that count launches (``KERNEL_PROFILER = True``): it changes every kernel's cache key, so with it
+# off the tests share compiled kernels with the CLI runs (subprocesses) of the same scenes.
 fresh_taichi()
+_profiled = [False]
 
 
 # Taichi keys a compiled kernel (in memory and in its offline cache on disk) by its IR, and the
@@ -61,11 +64,13 @@ def _keeps_taichi_objects(item) -> bool:
 
 def pytest_runtest_setup(item):
     mod = item.module.__name__ if item.module is not None else None
+    profiled = bool(getattr(item.module, "KERNEL_PROFILER", False))
     boundary = mod != _last_module[0] or not _keeps_taichi_objects(item)
-    if _last_module[0] is not None and boundary and _snode_trees() > 0:
+    if (_last_module[0] is not None and boundary and _snode_trees() > 0) or profiled != _profiled[0]:
         for name, m in list(sys.modules.items()):
             if name.startswith("tests.") or name.startswith("test_"):
                 for clear in _module_caches(m):
                     clear()
-        fresh_taichi()
+        fresh_taichi(profiler=profiled)
+        _profiled[0] = profiled
     _last_module[0] = mod

@@ -20,6 +20,7 @@ from taichi_apic.scene.loader import SceneError, apply_overrides, load_scene, sc
 from taichi_apic.outputs import read_diagnostics
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+KERNEL_PROFILER = True      # the tests count launched kernels (conftest.py starts a profiled program)
 FOUNTAIN = os.path.join(ROOT, "scenes", "fountain_2d.toml")
 SRC = "scenes/x.toml"
 

@@ -13,6 +13,7 @@ from taichi_apic.scene.loader import apply_overrides, load_scene
 from taichi_apic.simulation import Simulation
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+KERNEL_PROFILER = True      # the tests count launched kernels (conftest.py starts a profiled program)
 
 
 def scene(name, grid=24):

@@ -27,9 +27,11 @@ def hide_modules(monkeypatch, *modules):
     monkeypatch.setattr(extras.importlib, "import_module", fake)
 
 
-def fresh_taichi():
+def fresh_taichi(profiler=False):
     """A new Taichi program (the old one writes its compiled kernels to the offline cache): the
     fields built next get the SNode ids a fresh process gives them, so kernels compiled for the
-    same scene by an earlier test, worker or process load from the cache (see conftest.py)."""
+    same scene by an earlier test, worker or process load from the cache (see conftest.py).
+    The kernel profiler is off, as in a CLI run (it is part of every kernel's cache key), unless
+    asked for: tests that count launches set ``KERNEL_PROFILER = True`` in their module."""
     runtime.finalize()
-    runtime.init(arch="cpu", precision="f32", profiler=True)
+    runtime.init(arch="cpu", precision="f32", profiler=profiler)

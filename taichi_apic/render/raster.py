@@ -42,6 +42,8 @@ import math
 import numpy as np
 import taichi as ti
 
+from taichi_apic.hostio import FieldPack
+
 F32 = ti.f32
 I32 = ti.i32
 INT_MAX = 2147483647
@@ -191,7 +193,7 @@ class Rasterizer:
         self.color = ti.Vector.field(3, F32, shape=self.max_particles)
         self.rgb = ti.Vector.field(3, F32, shape=(H, W))      # [row, col], row 0 = top
         self.bg = ti.Vector.field(3, F32, shape=())
-        self.bg[None] = bg
+        init = {"bg": np.asarray(bg, np.float32)}      # the small constant fields' first values
         # outline segments in pixel coordinates: (col0, row0, z0, col1, row1, z1)
         self.n_seg = ti.field(I32, shape=())
         self.seg = ti.Vector.field(6, F32, shape=12 if dim == 3 else 4)
@@ -203,9 +205,9 @@ class Rasterizer:
         self.csph = ti.Vector.field(dim + 1, F32, shape=max(1, self.n_sph))    # centre, radius
         self.cbox = ti.Vector.field(2 * dim, F32, shape=max(1, self.n_box))    # min, max
         self.cpl = ti.Vector.field(2 * dim, F32, shape=max(1, self.n_pl))      # point, unit normal
-        for fld, rows in ((self.csph, spheres), (self.cbox, boxes), (self.cpl, planes)):
+        for name, rows in (("csph", spheres), ("cbox", boxes), ("cpl", planes)):
             if rows:
-                fld.from_numpy(np.array(rows, np.float32))
+                init[name] = np.array(rows, np.float32)
         self.c_rgb = ti.Vector.field(3, F32, shape=(H, W))    # the collider layer's colour
         # moving colliders (``motion.py``): their shape in the declared frame (type 0 sphere:
         # centre, radius; 1 box: min, max; 2 plane: point, unit normal) and their pose at the
@@ -223,9 +225,21 @@ class Rasterizer:
                 geo[k, 0] = code
                 geo[k, 1:1 + len(row)] = row
             self.cmov = ti.Vector.field(1 + 2 * dim, F32, shape=self.n_mov)
-            self.cmov.from_numpy(geo)
             self.cmov_pose = ti.Vector.field(2 * dim + dim * dim, F32, shape=self.n_mov)
-            self._set_poses(0.0)
+            init["cmov"], init["cmov_pose"] = geo, self._pose_rows(0.0)
+        if dim == 3:
+            self.eye = ti.Vector.field(3, F32, shape=())
+            self.axes = ti.Matrix.field(3, 3, F32, shape=())   # rows: right, up, forward
+            self.focal = ti.field(F32, shape=())                # pixels per unit tan
+            self.inv_focal = ti.field(F32, shape=())
+            self.light = ti.Vector.field(3, F32, shape=())      # camera axes, unit
+            self.fog_z = ti.Vector.field(2, F32, shape=())      # nearest, farthest box depth
+        # the small constant fields are written from the host together (``upload``): one
+        # kernel for all of them, where each field's own from_numpy / f[None] = compiles one
+        names = ("bg", "n_seg", "seg", "csph", "cbox", "cpl", "cmov", "cmov_pose",
+                 "eye", "axes", "focal", "inv_focal", "light", "fog_z")
+        self._uniforms = FieldPack({k: getattr(self, k) for k in names if getattr(self, k, None) is not None})
+        self.upload(**init)
         self.shape_colliders = [c for c in colliders or () if getattr(c, "type", None) in ("mesh", "polygon")]
 
         if dim == 2:
@@ -242,12 +256,6 @@ class Rasterizer:
         else:
             self.depth = ti.field(I32, shape=(H, W))
             self.owner = ti.field(I32, shape=(H, W))
-            self.eye = ti.Vector.field(3, F32, shape=())
-            self.axes = ti.Matrix.field(3, 3, F32, shape=())   # rows: right, up, forward
-            self.focal = ti.field(F32, shape=())                # pixels per unit tan
-            self.inv_focal = ti.field(F32, shape=())
-            self.light = ti.Vector.field(3, F32, shape=())      # camera axes, unit
-            self.fog_z = ti.Vector.field(2, F32, shape=())      # nearest, farthest box depth
             # The floor is the domain face at the low end of the camera's up axis (fixed
             # here, at construction); the shadow map covers it.
             cam = camera if camera is not None else _default_camera(size)
@@ -276,8 +284,7 @@ class Rasterizer:
         for k in range(4):
             (a0, a1), (b0, b1) = corners[k], corners[(k + 1) % 4]
             segs[k] = (a0, a1, 1.0, b0, b1, 1.0)
-        self.seg.from_numpy(segs)
-        self.n_seg[None] = 4
+        self.upload(seg=segs, n_seg=np.array(4, np.int32))
 
     def set_camera(self, camera):
         """Point the 3D camera (``.position``, ``.look_at``, ``.up``, ``.fov`` in degrees)."""
@@ -302,18 +309,13 @@ class Rasterizer:
         light = np.asarray(LIGHT_CAM, np.float64)
         self.light_camera = light / np.linalg.norm(light)
         self.light_world = self._axes.T @ self.light_camera
-        self.eye[None] = eye.astype(np.float32)
-        self.axes[None] = self._axes.astype(np.float32)
-        self.focal[None] = self._focal
-        self.inv_focal[None] = 1.0 / self._focal
-        self.light[None] = self.light_camera.astype(np.float32)
 
         # box corners and edges in camera coordinates, clipped to the near plane
         size = np.asarray(self.domain_size)
         corners = np.array([[(k >> a) & 1 for a in range(3)] for k in range(8)], np.float64) * size
         cam = (corners - eye) @ self._axes.T
         zs = np.clip(cam[:, 2], NEAR, None)
-        self.fog_z[None] = (float(zs.min()), float(max(zs.max(), zs.min() + 1e-6)))
+        fog_z = (float(zs.min()), float(max(zs.max(), zs.min() + 1e-6)))
         segs = []
         for i in range(8):
             for a in range(3):
@@ -332,17 +334,24 @@ class Rasterizer:
         arr = np.zeros((12, 6), np.float32)
         if segs:
             arr[:len(segs)] = np.array(segs, np.float32)
-        self.seg.from_numpy(arr)
-        self.n_seg[None] = len(segs)
+        self.upload(eye=eye, axes=self._axes, focal=np.array(self._focal), inv_focal=np.array(1.0 / self._focal),
+                    light=self.light_camera, fog_z=np.array(fog_z), seg=arr, n_seg=np.array(len(segs)))
         self._bake_colliders_3d()
         self._bake_shape_colliders()
 
-    def _set_poses(self, t):
+    def upload(self, **arrays):
+        """Set some of the small constant fields (name=array) in one copy."""
+        self._uniforms.from_numpy(arrays)
+
+    def _pose_rows(self, t):
         rows = []
         for m in self.motions:
             pose = m.at(t)
             rows.append(list(m.pivot) + list(pose.p) + [c for r in pose.R for c in r])
-        self.cmov_pose.from_numpy(np.array(rows, np.float32))
+        return np.array(rows, np.float32)
+
+    def _set_poses(self, t):
+        self.upload(cmov_pose=self._pose_rows(t))
 
     def at_time(self, t):
         """Draw the moving colliders where they are at time t (re-bakes the collider layer;
