@@ -5,9 +5,10 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from tests.util import fresh_taichi  # noqa: E402
 
-# One Taichi program at a time per test process; the kernel profiler is on only for the modules
-# that count launches (``KERNEL_PROFILER = True``): it changes every kernel's cache key, so with it
-# off the tests share compiled kernels with the CLI runs (subprocesses) of the same scenes.
+# One Taichi program at a time per test process; the kernel profiler is on only for the tests
+# that count launches (``@pytest.mark.kernel_profiler``, or ``KERNEL_PROFILER = True`` for a whole
+# module): it changes every kernel's cache key, so with it off the tests share compiled kernels
+# with the CLI runs (subprocesses) of the same scenes.
 fresh_taichi()
 _profiled = [False]
 
@@ -62,9 +63,14 @@ def _keeps_taichi_objects(item) -> bool:
     return _shares_taichi[mod]
 
 
+def pytest_configure(config):
+    config.addinivalue_line("markers", "kernel_profiler: run the test on a Taichi program with the kernel profiler on")
+
+
 def pytest_runtest_setup(item):
     mod = item.module.__name__ if item.module is not None else None
-    profiled = bool(getattr(item.module, "KERNEL_PROFILER", False))
+    profiled = bool(getattr(item.module, "KERNEL_PROFILER", False)) \
+        or item.get_closest_marker("kernel_profiler") is not None
     boundary = mod != _last_module[0] or not _keeps_taichi_objects(item)
     if (_last_module[0] is not None and boundary and _snode_trees() > 0) or profiled != _profiled[0]:
         for name, m in list(sys.modules.items()):

@@ -21,7 +21,9 @@ def scene(name, grid=24):
 
 
 def launched_kernels(sim, frames=1):
-    """Names of the kernels launched while the simulation advances ``frames`` frames."""
+    """Names of the kernels launched while the simulation advances ``frames`` frames (the test
+    needs Taichi's kernel profiler: ``@pytest.mark.kernel_profiler``)."""
+    assert impl.current_cfg().kernel_profiler, "mark the test @pytest.mark.kernel_profiler"
     ti.profiler.clear_kernel_profiler_info()
     for _ in range(frames):
         sim.advance_frame()

@@ -320,6 +320,7 @@ def test_plan_names_the_model_and_its_return_mapping():
     assert "sand: Drucker-Prager in Hencky strain, friction angle 30 deg, volume correction" in text
 
 
+@pytest.mark.kernel_profiler
 def test_only_sand_scenes_compile_and_launch_the_drucker_prager_mapping():
     """A jelly scene builds no Sand model and launches no plasticity stage (so no
     Drucker-Prager code is compiled: the mapping lives in the sand model's plasticity hook,

@@ -274,6 +274,7 @@ def test_apic_flip_keeps_angular_momentum_and_energy_on_the_rotating_disk():
     assert abs(out["aflip"][1] - 1) < abs(out["apic"][1] - 1) + 1e-3
 
 
+@pytest.mark.kernel_profiler
 def test_only_the_chosen_scheme_is_compiled():
     """PolyPIC carries its mode coefficients and no FLIP old-velocity grid; APIC/FLIP carries
     the old-velocity grid (MPM: its force-free momentum and dv; MAC: u_old per face) and no
