@@ -3,6 +3,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from taichi_apic import runtime  # noqa: E402
 from tests.util import fresh_taichi  # noqa: E402
 
 # One Taichi program at a time per test process; the kernel profiler is on only for the tests
@@ -11,6 +12,18 @@ from tests.util import fresh_taichi  # noqa: E402
 # with the CLI runs (subprocesses) of the same scenes.
 fresh_taichi()
 _profiled = [False]
+
+# Each test module compiles into an offline-cache folder of its own, under the one configured
+# (TI_OFFLINE_CACHE_FILE_PATH, or Taichi's default), which the CLI subprocesses it starts inherit.
+# Taichi merges a folder's whole index into its file at every program's end and, past 100 MB,
+# evicts a quarter of the folder: one folder for the whole suite grew to thousands of kernels,
+# each of the suite's ~600 program ends paid for the merge, and evictions dropped kernels that
+# later tests needed.  A module's tests (and its subprocesses) share most of their kernels.
+_CACHE_ROOT = runtime.cache_folder()
+
+
+def _module_cache(mod):
+    return os.path.join(_CACHE_ROOT, "tests", (mod or "none").rsplit(".", 1)[-1])
 
 
 # Taichi keys a compiled kernel (in memory and in its offline cache on disk) by its IR, and the
@@ -72,7 +85,10 @@ def pytest_runtest_setup(item):
     profiled = bool(getattr(item.module, "KERNEL_PROFILER", False)) \
         or item.get_closest_marker("kernel_profiler") is not None
     boundary = mod != _last_module[0] or not _keeps_taichi_objects(item)
-    if (_last_module[0] is not None and boundary and _snode_trees() > 0) or profiled != _profiled[0]:
+    cache = _module_cache(mod)
+    if (_last_module[0] is not None and boundary and _snode_trees() > 0) or profiled != _profiled[0] \
+            or cache != os.environ.get("TI_OFFLINE_CACHE_FILE_PATH"):
+        os.environ["TI_OFFLINE_CACHE_FILE_PATH"] = cache
         for name, m in list(sys.modules.items()):
             if name.startswith("tests.") or name.startswith("test_"):
                 for clear in _module_caches(m):
