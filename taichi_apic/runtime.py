@@ -16,6 +16,7 @@ import textwrap
 
 import taichi as ti
 
+CACHE_LIMIT_BYTES = 1 << 30      # Taichi's offline kernel cache (its default: 100 MB)
 _ARCHS = {"cpu": "cpu", "gpu": "gpu", "cuda": "cuda", "vulkan": "vulkan", "metal": "metal"}
 _state = {"arch": None}
 
@@ -119,8 +120,14 @@ def init(arch: str = "cpu", precision: str = "f32", threads: int | None = None,
     # made 80-90 % of a cold 3D start (jelly_3d 30 s -> 7 s, dam_break_3d 56 s -> 15 s without
     # them) while LLVM's optimiser, which still runs, recovers the speed: tools/bench_mpm.py
     # and tools/bench_fluid.py measure the steps as fast or faster (README, "Speed").
-    # TI_ADVANCED_OPTIMIZATION=1 / TI_LOG_LEVEL=debug in the environment take precedence.
-    for key in ("advanced_optimization", "log_level"):
+    # Taichi's offline cache is capped at 100 MB, past which every process end evicts a quarter
+    # of it (least recently used first): about twenty scene configurations, so a user switching
+    # between scenes and grid sizes recompiled kernels they had compiled minutes before.  1 GiB
+    # holds a few hundred.
+    kw["offline_cache_max_size_of_files"] = CACHE_LIMIT_BYTES
+    # TI_ADVANCED_OPTIMIZATION=1 / TI_LOG_LEVEL=debug / TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES=N in the
+    # environment take precedence.
+    for key in ("advanced_optimization", "log_level", "offline_cache_max_size_of_files"):
         if os.environ.get("TI_" + key.upper()):
             kw.pop(key)
     if threads:

@@ -72,3 +72,18 @@ def test_interrupted_run_writes_the_cache(tmp_path):
     rc, log, compiled, cached = cli(run_args("jelly_drop_2d.toml", tmp_path / "b"), cache)
     assert rc == 0, log[-2000:]
     assert cached > 10 and compiled == 0, (compiled, cached)
+
+
+def test_the_kernel_cache_holds_a_gibibyte_unless_the_environment_sets_its_size(tmp_path):
+    """Taichi's own cap is 100 MB (about 75 toy scene configurations), past which each process
+    end evicts a quarter of the cache; runtime.init raises it to 1 GiB, and
+    TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES still overrides it."""
+    code = ("from taichi_apic import runtime; import taichi as ti; runtime.init(); "
+            "print('cap', ti.lang.impl.current_cfg().offline_cache_max_size_of_files)")
+    env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(tmp_path))
+    env.pop("TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES", None)
+    for extra, want in (({}, 1 << 30), ({"TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES": "12345678"}, 12345678)):
+        p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=dict(env, **extra),
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, p.stderr[-2000:]
+        assert f"cap {want}" in p.stdout, p.stdout

@@ -274,38 +274,6 @@ def test_apic_flip_keeps_angular_momentum_and_energy_on_the_rotating_disk():
     assert abs(out["aflip"][1] - 1) < abs(out["apic"][1] - 1) + 1e-3
 
 
-@pytest.mark.kernel_profiler
-def test_only_the_chosen_scheme_is_compiled():
-    """PolyPIC carries its mode coefficients and no FLIP old-velocity grid; APIC/FLIP carries
-    the old-velocity grid (MPM: its force-free momentum and dv; MAC: u_old per face) and no
-    modes; APIC neither.  The stage kernels launched are the same three (MPM) in each."""
-    from tests.test_pipeline import launched_kernels
-    built = {}
-    for scheme in ("apic", "polypic", "apic_flip"):
-        mpm = sim_for("mpm", scheme, 2)
-        fluid = sim_for("fluid", scheme, 2)
-        g = mpm.solver.grid
-        built[scheme] = (mpm.solver.state.P is not None, g.mv_old is not None, g.dv is not None,
-                         fluid.solver.state.P is not None,
-                         all(c.v_old is not None for c in fluid.solver.layout.groups))
-        assert {"p2g", "grid_update", "g2p"} <= launched_kernels(mpm)
-        assert "P" in mpm.solver.state.fields() if scheme == "polypic" else "P" not in mpm.solver.state.fields()
-    assert built["apic"] == (False, False, False, False, False)
-    assert built["polypic"] == (True, False, False, True, False)
-    assert built["apic_flip"] == (False, True, True, False, True)
-
-
-# ---------------------------------------------------------------------------------- the loader
-def water_scene(solver, **transfer):
-    from tests.test_scene import small_2d
-    d = small_2d()
-    d["solver"] = solver
-    d["materials"] = {"water": {"model": "water"}}
-    d["bodies"][0]["material"] = "water"
-    d["transfer"] = transfer
-    return d
-
-
 @pytest.mark.parametrize("solver,transfer,key,allowed", [
     ("fluid", {"scheme": "polypic", "order": 1}, "transfer.order", "order = 2 or 3 with polypic"),
     ("fluid", {"scheme": "polypic", "modes": 10}, "transfer.modes", "4 <= modes <= 9"),
@@ -361,3 +329,37 @@ def test_polypic_refuses_mpm_water_in_one_line():
     d = small_2d()
     d["transfer"] = {"scheme": "polypic"}
     assert scene_from_dict(d, source="x.toml").transfer.scheme == "polypic"
+
+
+# last in the module: it needs a profiled Taichi program, and switching to one drops the
+# module's cached simulations (conftest.py)
+@pytest.mark.kernel_profiler
+def test_only_the_chosen_scheme_is_compiled():
+    """PolyPIC carries its mode coefficients and no FLIP old-velocity grid; APIC/FLIP carries
+    the old-velocity grid (MPM: its force-free momentum and dv; MAC: u_old per face) and no
+    modes; APIC neither.  The stage kernels launched are the same three (MPM) in each."""
+    from tests.test_pipeline import launched_kernels
+    built = {}
+    for scheme in ("apic", "polypic", "apic_flip"):
+        mpm = sim_for("mpm", scheme, 2)
+        fluid = sim_for("fluid", scheme, 2)
+        g = mpm.solver.grid
+        built[scheme] = (mpm.solver.state.P is not None, g.mv_old is not None, g.dv is not None,
+                         fluid.solver.state.P is not None,
+                         all(c.v_old is not None for c in fluid.solver.layout.groups))
+        assert {"p2g", "grid_update", "g2p"} <= launched_kernels(mpm)
+        assert "P" in mpm.solver.state.fields() if scheme == "polypic" else "P" not in mpm.solver.state.fields()
+    assert built["apic"] == (False, False, False, False, False)
+    assert built["polypic"] == (True, False, False, True, False)
+    assert built["apic_flip"] == (False, True, True, False, True)
+
+
+# ---------------------------------------------------------------------------------- the loader
+def water_scene(solver, **transfer):
+    from tests.test_scene import small_2d
+    d = small_2d()
+    d["solver"] = solver
+    d["materials"] = {"water": {"model": "water"}}
+    d["bodies"][0]["material"] = "water"
+    d["transfer"] = transfer
+    return d
