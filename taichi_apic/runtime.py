@@ -121,9 +121,9 @@ def init(arch: str = "cpu", precision: str = "f32", threads: int | None = None,
     # them) while LLVM's optimiser, which still runs, recovers the speed: tools/bench_mpm.py
     # and tools/bench_fluid.py measure the steps as fast or faster (README, "Speed").
     # Taichi's offline cache is capped at 100 MB, past which every process end evicts a quarter
-    # of it (least recently used first): about twenty scene configurations, so a user switching
+    # of it (least recently used first): about a hundred toy scene configurations, so a user switching
     # between scenes and grid sizes recompiled kernels they had compiled minutes before.  1 GiB
-    # holds a few hundred.
+    # holds about a thousand.
     kw["offline_cache_max_size_of_files"] = CACHE_LIMIT_BYTES
     # TI_ADVANCED_OPTIMIZATION=1 / TI_LOG_LEVEL=debug / TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES=N in the
     # environment take precedence.

@@ -54,7 +54,7 @@ def test_interrupted_run_writes_the_cache(tmp_path):
     out = tmp_path / "run"
     env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(cache))
     cmd = [sys.executable, "-m", "taichi_apic"] + run_args("jelly_drop_2d.toml", out)
-    cmd[cmd.index("--frames") + 1] = "400"
+    cmd[cmd.index("--frames") + 1] = "100000"    # cannot finish before the signal, however fast frames come
     p = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     try:
@@ -75,7 +75,7 @@ def test_interrupted_run_writes_the_cache(tmp_path):
 
 
 def test_the_kernel_cache_holds_a_gibibyte_unless_the_environment_sets_its_size(tmp_path):
-    """Taichi's own cap is 100 MB (about 75 toy scene configurations), past which each process
+    """Taichi's own cap is 100 MB (about a hundred toy scene configurations), past which each process
     end evicts a quarter of the cache; runtime.init raises it to 1 GiB, and
     TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES still overrides it."""
     code = ("from taichi_apic import runtime; import taichi as ti; runtime.init(); "
