@@ -181,11 +181,8 @@ def restore(sim, ckpt: Checkpoint) -> List[str]:
         elif tuple(ckpt.arrays[k].shape) != pack.shape(k):
             raise CheckpointError(f"{ckpt.path}: state/{k} has shape {ckpt.arrays[k].shape}, the simulation "
                                   f"{pack.shape(k)}; allowed: a checkpoint of the same scene")
-    if not rebin:
-        pack.from_numpy({k: ckpt.arrays[k] for k in fields})
-    else:
-        FieldPack({k: f for k, f in fields.items() if not k.startswith("bin_")}).from_numpy(
-            {k: ckpt.arrays[k] for k in fields if not k.startswith("bin_")})
+    # with a re-sort ahead the binning fields keep what they hold (a partial set)
+    pack.from_numpy({k: ckpt.arrays[k] for k in fields if not (rebin and k.startswith("bin_"))})
     if rebin and sim.solver.binning is not None:
         sim.solver.binning.sort()
         notes.append("the CPU thread count differs from the interrupted run's: particles were "

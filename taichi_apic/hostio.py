@@ -171,15 +171,13 @@ class FieldPack:
         for name, a in arrays.items():
             if tuple(np.shape(a)) != self.shape(name):
                 raise ValueError(f"{name}: shape {tuple(np.shape(a))}, the field's is {self.shape(name)}")
-        if not self.one_kernel or len(arrays) < len(self.slots):
+        if not self.one_kernel:
+            for name, a in arrays.items():
+                self.by_name[name].field.from_numpy(np.ascontiguousarray(a, self.by_name[name].np_dtype))
+            return
+        if len(arrays) < len(self.slots):
             # a partial set must not overwrite the fields it leaves out: read them first
-            current = self.to_numpy() if self.one_kernel else {}
-            if not self.one_kernel:
-                for name, a in arrays.items():
-                    self.by_name[name].field.from_numpy(np.ascontiguousarray(a, self.by_name[name].np_dtype))
-                return
-            current.update(arrays)
-            arrays = current
+            arrays = {**self.to_numpy(), **arrays}
         buf = np.empty(self.words, np.uint32)
         for s in self.slots:
             s.view(buf)[...] = np.asarray(arrays[s.name]).astype(s.np_dtype, copy=False)

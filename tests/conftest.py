@@ -11,7 +11,6 @@ from tests.util import fresh_taichi  # noqa: E402
 # module): it changes every kernel's cache key, so with it off the tests share compiled kernels
 # with the CLI runs (subprocesses) of the same scenes.
 fresh_taichi()
-_profiled = [False]
 
 # Each test module compiles into an offline-cache folder of its own, under the one configured
 # (TI_OFFLINE_CACHE_FILE_PATH, or Taichi's default), which the CLI subprocesses it starts inherit.
@@ -39,6 +38,11 @@ def _module_cache(mod):
 # (a worker that built a few hundred simulations in one program crashed in the next allocation).
 _last_module = [None]
 _shares_taichi = {}
+
+
+def _profiler_on() -> bool:
+    from taichi.lang import impl
+    return bool(impl.current_cfg().kernel_profiler)
 
 
 def _snode_trees() -> int:
@@ -86,7 +90,7 @@ def pytest_runtest_setup(item):
         or item.get_closest_marker("kernel_profiler") is not None
     boundary = mod != _last_module[0] or not _keeps_taichi_objects(item)
     cache = _module_cache(mod)
-    if (_last_module[0] is not None and boundary and _snode_trees() > 0) or profiled != _profiled[0] \
+    if (_last_module[0] is not None and boundary and _snode_trees() > 0) or profiled != _profiler_on() \
             or cache != os.environ.get("TI_OFFLINE_CACHE_FILE_PATH"):
         os.environ["TI_OFFLINE_CACHE_FILE_PATH"] = cache
         for name, m in list(sys.modules.items()):
@@ -94,5 +98,4 @@ def pytest_runtest_setup(item):
                 for clear in _module_caches(m):
                     clear()
         fresh_taichi(profiler=profiled)
-        _profiled[0] = profiled
     _last_module[0] = mod

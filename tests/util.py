@@ -32,6 +32,7 @@ def fresh_taichi(profiler=False):
     fields built next get the SNode ids a fresh process gives them, so kernels compiled for the
     same scene by an earlier test, worker or process load from the cache (see conftest.py).
     The kernel profiler is off, as in a CLI run (it is part of every kernel's cache key), unless
-    asked for: tests that count launches set ``KERNEL_PROFILER = True`` in their module."""
+    asked for: tests that count launches are marked ``@pytest.mark.kernel_profiler`` (or set
+    ``KERNEL_PROFILER = True`` in their module)."""
     runtime.finalize()
     runtime.init(arch="cpu", precision="f32", profiler=profiler)
