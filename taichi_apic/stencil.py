@@ -90,7 +90,7 @@ class BSpline:
         return ti.grouped(ti.ndrange(*((self.support,) * self.dim)))
 
     @ti.func
-    def weight(self, w, off):
+    def weight(self, w: ti.template(), off: ti.template()):
         """Tensor-product weight of stencil node ``off``."""
         r = ti.cast(1.0, self.real)
         for d in ti.static(range(self.dim)):

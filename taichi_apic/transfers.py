@@ -140,7 +140,7 @@ class Transfer:
 
     # -- helpers -----------------------------------------------------------
     @ti.func
-    def accumulate(self, f: ti.template(), I, val):
+    def accumulate(self, f: ti.template(), I: ti.template(), val: ti.template()):
         """f[I] += val, atomically or as a plain add (see module docstring)."""
         if ti.static(self.atomic):
             f[I] += val
@@ -196,7 +196,7 @@ class Transfer:
             return ti.Matrix.zero(self.real, 1, 1), ti.Vector.zero(self.real, 1)
 
     @ti.func
-    def mode_value(self, G, off, r: ti.template()):
+    def mode_value(self, G: ti.template(), off: ti.template(), r: ti.template()):
         """s_r at stencil node ``off``: prod_d G_{j_d}(z_{off_d})."""
         q = ti.static(self.stencil.order + 1)
         s = ti.cast(1.0, self.real)
@@ -249,7 +249,7 @@ class Transfer:
         return e
 
     @ti.func
-    def int_times(self, k: ti.template(), x):
+    def int_times(self, k: ti.template(), x: ti.template()):
         """k x for a small static integer k != 0: x or -x without a product."""
         r = x
         if ti.static(k == -1):
@@ -259,7 +259,20 @@ class Transfer:
         return r
 
     @ti.func
-    def times_offset(self, M, off: ti.template()):
+    def rows(self, M, comps: ti.template()):
+        """The rows ``comps`` (a static tuple) of a vector or matrix: the whole of it when they
+        are all of its rows, so a collocated group's P2G is unchanged."""
+        if ti.static(tuple(comps) == tuple(range(M.get_shape()[0]))):
+            return M
+        else:
+            if ti.static(len(M.get_shape()) == 1):
+                return ti.Vector([M[a] for a in ti.static(comps)])
+            else:
+                return ti.Matrix([[M[a, d] for d in ti.static(range(M.get_shape()[1]))]
+                                  for a in ti.static(comps)])
+
+    @ti.func
+    def times_offset(self, M: ti.template(), off: ti.template()):
         """M @ (off - centre) for a static stencil offset, ``centre`` the stencil's middle node
         (quadratic: 1, cubic: 2): sums and differences of M's columns, no products."""
         r = ti.Vector.zero(self.real, M.n)
@@ -271,16 +284,14 @@ class Transfer:
         return r
 
     @ti.func
-    def outer_offset(self, u, off: ti.template()):
-        """u (off - centre)^T for a static stencil offset (``times_offset``'s centre): columns
-        0, u, -u or a multiple of u."""
-        r = ti.Matrix.zero(self.real, u.n, self.dim)
+    def add_outer_offset(self, M: ti.template(), u: ti.template(), off: ti.template()):
+        """M += u (off - centre)^T in place, for a static stencil offset (``times_offset``'s
+        centre): u, -u or a multiple of u added to the columns of M whose offset is not 0."""
         for d in ti.static(range(self.dim)):
             k = ti.static(off[d] - self.stencil.support // 2)
             if ti.static(k != 0):
                 for a in ti.static(range(u.n)):
-                    r[a, d] = self.int_times(k, u[a])
-        return r
+                    M[a, d] += self.int_times(k, u[a])
 
     # -- particle to grid --------------------------------------------------
     @ti.func
@@ -304,35 +315,56 @@ class Transfer:
             Gp, _norms = self.poly_tables(fx, w)
             # mv + A (x_i - x_p) = (mv - Ad (fx - c)) + Ad (off - c), c the stencil's middle
             # node: what varies over the stencil is Ad's columns times small integers (adds, no
-            # products per node); measured from the middle, both parts stay as small as dpos
-            at0 = mv - Ad @ (fx - self.real(float(self.stencil.support // 2)))
+            # products per node); measured from the middle, both parts stay as small as dpos.
+            # Only the group's own components are formed (a MAC face group: one of dim)
+            at0 = self.rows(mv - Ad @ (fx - self.real(float(self.stencil.support // 2))), g.components)
+            Adg = self.rows(Ad, g.components)
             for off in ti.static(self.stencil.offsets()):
                 weight = self.stencil.weight(w, off)
-                dpos = (off.cast(self.real) - fx) * self.real(self.dx)
                 I = base + off
-                mom = weight * (at0 + self.times_offset(Ad, off))
+                mom = weight * (at0 + self.times_offset(Adg, off))
                 if ti.static(self.poly):
-                    hi = ti.Vector.zero(self.real, self.dim)
+                    hi = ti.Vector.zero(self.real, ti.static(len(g.components)))
                     for r in ti.static(range(self.n_poly)):
                         s = self.mode_value(Gp, off, r)
-                        for a in ti.static(g.components):
-                            hi[a] += s * Pp[a, r]
+                        for c in ti.static(range(len(g.components))):
+                            hi[c] += s * Pp[g.components[c], r]
                     mom += (weight * mp) * hi
                 if ti.static(g.vector):
                     self.accumulate(g.p2g_target, I, mom)
                 else:
-                    self.accumulate(g.p2g_target, I, mom[g.components[0]])
+                    self.accumulate(g.p2g_target, I, mom[0])
                 self.accumulate(g.m, I, weight * mp)
                 if ti.static(self.flip and with_force):
-                    old = weight * mv
+                    old = weight * self.rows(mv, g.components)
                     if ti.static(self.aflip):
-                        old = weight * (mv + A_free @ dpos)
+                        dpos = (off.cast(self.real) - fx) * self.real(self.dx)
+                        old = weight * self.rows(mv + A_free @ dpos, g.components)
                     if ti.static(g.vector):
                         self.accumulate(g.p2g_old_target, I, old)
                     else:
-                        self.accumulate(g.p2g_old_target, I, old[g.components[0]])
+                        self.accumulate(g.p2g_old_target, I, old[0])
 
     # -- grid to particle --------------------------------------------------
+    @ti.func
+    def gather(self, xp):
+        """sum_i w_ip v_i: the grid velocity at xp, PIC's G2P velocity and nothing else (what
+        ``g2p`` returns as v_new for PIC, bit for bit, without the gradient it also forms)."""
+        v = ti.Vector.zero(self.real, self.dim)
+        for g in ti.static(self.layout.groups):
+            X = xp * self.real(self.inv_dx) - ti.Vector([self.real(o) for o in ti.static(g.offset)])
+            base, fx = self.stencil.base_fx(X)
+            w = self.stencil.weights(fx)
+            Sv = ti.Vector.zero(self.real, ti.static(len(g.components)))
+            for off in ti.static(self.stencil.offsets()):
+                if ti.static(g.vector):
+                    Sv += self.stencil.weight(w, off) * g.v[base + off]
+                else:
+                    Sv[0] += self.stencil.weight(w, off) * g.v[base + off]
+            for c in ti.static(range(len(g.components))):
+                v[g.components[c]] += Sv[c]
+        return v
+
     @ti.func
     def g2p(self, xp, vp):
         """Gather one particle.  Returns (v_new, C_new, grad_v, P_new, v_move):
@@ -366,23 +398,27 @@ class Transfer:
             for off in ti.static(self.stencil.offsets()):
                 weight = self.stencil.weight(w, off)
                 I = base + off
-                # lever arm (linear form: the weight gradient)
-                arm = ti.Vector.zero(self.real, self.dim)
-                if ti.static(not self.stencil.has_constant_D):
-                    arm = self.stencil.grad_weight(w, dw, off, self.real(self.inv_dx))
                 vi = g.v[I]
                 if ti.static(self.stencil.has_constant_D):
                     wv = weight * vi
                     if ti.static(g.vector):
                         Sv += wv
-                        Mv += self.outer_offset(wv, off)
+                        self.add_outer_offset(Mv, wv, off)
                     else:
                         Sv[0] += wv
-                        Mv += self.outer_offset(ti.Vector([wv]), off)
-                if ti.static(g.vector):
-                    if ti.static(not self.stencil.has_constant_D):
+                        self.add_outer_offset(Mv, ti.Vector([wv]), off)
+                else:
+                    # the linear form's lever arm: the weight gradient
+                    arm = self.stencil.grad_weight(w, dw, off, self.real(self.inv_dx))
+                    if ti.static(g.vector):
                         v_pic += weight * vi
                         B += vi.outer_product(arm)
+                    else:
+                        a = ti.static(g.components[0])
+                        v_pic[a] += weight * vi
+                        for d in ti.static(range(self.dim)):
+                            B[a, d] += vi * arm[d]
+                if ti.static(g.vector):
                     if ti.static(self.flip):
                         if ti.static(g.has_dv):
                             dv += weight * g.dv[I]
@@ -395,10 +431,6 @@ class Transfer:
                                 P[a, r] += s * vi[a]
                 else:
                     a = ti.static(g.components[0])
-                    if ti.static(not self.stencil.has_constant_D):
-                        v_pic[a] += weight * vi
-                        for d in ti.static(range(self.dim)):
-                            B[a, d] += vi * arm[d]
                     if ti.static(self.flip):
                         if ti.static(g.has_dv):
                             dv[a] += weight * g.dv[I]

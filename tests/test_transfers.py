@@ -6,6 +6,7 @@ round-off; PIC keeps about 0.71 of it (it loses ~(dx/R)^2 per trip);
 FLIP with alpha = 0 is PIC.
 """
 import numpy as np
+import taichi as ti
 import pytest
 
 from taichi_apic.simulation import Simulation
@@ -145,3 +146,32 @@ def test_pic_and_flip_particles_carry_no_affine_energy():
     sim.substep(0.0)
     assert np.abs(sim.solver.C.to_numpy()).max() > 0
     assert sim.diagnostics()["affine_kinetic_energy"] == 0.0
+
+
+@ti.kernel
+def _sample_both(s: ti.template(), xs: ti.template(), gathered: ti.template(), pic: ti.template()):
+    for i in xs:
+        gathered[i] = s.sampler.gather(xs[i])
+        v, _C, _G, _P, _move = s.sampler.g2p(xs[i], ti.Vector.zero(s.real, s.dim))
+        pic[i] = v
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_advection_gather_is_pic_g2p_velocity_bit_for_bit(order):
+    """The fluid's RK2 advection samples the grid with ``Transfer.gather``, which forms only
+    sum_i w_ip v_i (per MAC component) and none of the velocity gradient G2P also builds: at
+    random points over the disk's grid it returns PIC's G2P velocity, every bit of it."""
+    sim = Simulation(disk_scene("apic", solver="fluid", model="water", order=order), precision="f64",
+                     fused=False)
+    s = sim.solver
+    round_trip(sim, lambda: None)                 # a P2G: the grid holds the spinning disk
+    n = 512
+    pts = 0.25 + 0.5 * np.random.default_rng(3).random((n, 2))
+    xs = ti.Vector.field(2, s.real, n)
+    gathered = ti.Vector.field(2, s.real, n)
+    pic = ti.Vector.field(2, s.real, n)
+    xs.from_numpy(pts)
+    _sample_both(s, xs, gathered, pic)
+    g, p = gathered.to_numpy(), pic.to_numpy()
+    assert np.abs(p).max() > 0.1                  # the points see the disk's velocity
+    assert np.array_equal(g.view(np.uint64), p.view(np.uint64))

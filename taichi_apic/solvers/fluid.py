@@ -453,8 +453,7 @@ class FluidSolver(Solver):
     @ti.func
     def sample(self, x):
         """Grid velocity at x: the transfer's PIC gather (the stencil, per component)."""
-        v, _C, _G, _P, _m = self.sampler.g2p(x, ti.Vector.zero(self.real, self.dim))
-        return v
+        return self.sampler.gather(x)
 
     @ti.func
     def clamp_interior(self, x):
