@@ -61,7 +61,11 @@ class FieldPack:
     ``ValueError`` naming the field), ``read()`` gives 0-d fields as Python numbers
     (vectors as lists)."""
 
-    def __init__(self, fields: Dict[str, object]):
+    def __init__(self, fields: Dict[str, object], host_written: bool = False):
+        """``host_written``: the fields are written through this pack only (no kernel writes
+        them) and start at zero, as Taichi allocates them: a partial ``from_numpy`` then fills
+        the fields it leaves out from the words this pack last wrote, with no ``pack`` kernel
+        to read them back (one kernel fewer to compile)."""
         self.slots = []
         offset = 0
         for name, f in fields.items():
@@ -71,6 +75,8 @@ class FieldPack:
         self.words = offset
         self.by_name = {s.name: s for s in self.slots}
         self.one_kernel = 0 < self.words <= _WORDS_MAX
+        self.host_written = bool(host_written)
+        self._written = None        # host_written: the buffer last unpacked
 
     def shape(self, name: str) -> tuple:
         """The array shape ``to_numpy`` gives for ``name``."""
@@ -175,13 +181,21 @@ class FieldPack:
             for name, a in arrays.items():
                 self.by_name[name].field.from_numpy(np.ascontiguousarray(a, self.by_name[name].np_dtype))
             return
-        if len(arrays) < len(self.slots):
+        if len(arrays) == len(self.slots):
+            buf = np.empty(self.words, np.uint32)
+        elif self.host_written:
+            # the fields left out hold what this pack wrote last (zero before the first write)
+            buf = self._written.copy() if self._written is not None else np.zeros(self.words, np.uint32)
+        else:
             # a partial set must not overwrite the fields it leaves out: read them first
-            arrays = {**self.to_numpy(), **arrays}
-        buf = np.empty(self.words, np.uint32)
-        for s in self.slots:
-            s.view(buf)[...] = np.asarray(arrays[s.name]).astype(s.np_dtype, copy=False)
+            buf = np.empty(self.words, np.uint32)
+            self._pack(buf)
+        for name, a in arrays.items():
+            s = self.by_name[name]
+            s.view(buf)[...] = np.asarray(a).astype(s.np_dtype, copy=False)
         self._unpack(buf)
+        if self.host_written:
+            self._written = buf
 
     def read(self) -> Dict[str, object]:
         """The 0-d fields as Python numbers (a 0-d vector or matrix as nested lists)."""

@@ -100,3 +100,30 @@ def test_a_set_of_fields_moves_in_one_kernel_launch_each_way():
     assert kinds(launches(lambda: pack.from_numpy({"f3": arrays["f0"]}))) == ["_pack", "_unpack"]
     assert np.array_equal(fs["f3"].to_numpy(), arrays["f0"]) and np.array_equal(fs["f4"].to_numpy(), arrays["f4"])
     assert len(launches(lambda: [f.to_numpy() for f in fs.values()])) == 8
+
+
+def test_a_host_written_pack_fills_a_partial_set_from_what_it_wrote_without_a_pack_launch():
+    """host_written=True (fields only this pack writes, such as the renderer's constants): a
+    partial write keeps the other fields at what the pack last wrote (zero, as allocated, before
+    the first write), bit for bit, and launches only the unpack kernel: no read-back."""
+    fs = mixed_fields()
+    pack = FieldPack(fs, host_written=True)
+    want = values(np.random.default_rng(4))
+    names = lambda: {re.sub(r"_kernel_\d+.*$", "", r.name).rsplit("_c", 1)[0]   # noqa: E731
+                     for r in impl.get_runtime().prog.get_kernel_profiler_records()}
+    ti.sync()
+    ti.profiler.clear_kernel_profiler_info()
+    pack.from_numpy({"x": want["x"], "s": want["s"]})          # before any full write
+    ti.sync()
+    assert names() == {"_unpack"}
+    assert same_bits(fs["x"].to_numpy(), want["x"]) and fs["s"][None] == want["s"]
+    assert not fs["C"].to_numpy().any() and not fs["m"].to_numpy().any()
+    pack.from_numpy(want)
+    ti.sync()
+    ti.profiler.clear_kernel_profiler_info()
+    pack.from_numpy({"m": np.arange(9, dtype=np.int32)})
+    ti.sync()
+    assert names() == {"_unpack"}
+    assert np.array_equal(fs["m"].to_numpy(), np.arange(9))
+    for k in ("x", "C", "s", "v0", "u", "M0"):
+        assert same_bits(fs[k].to_numpy(), want[k].astype(fs[k].to_numpy().dtype)), k

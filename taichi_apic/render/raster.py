@@ -235,10 +235,12 @@ class Rasterizer:
             self.light = ti.Vector.field(3, F32, shape=())      # camera axes, unit
             self.fog_z = ti.Vector.field(2, F32, shape=())      # nearest, farthest box depth
         # the small constant fields are written from the host together (``upload``): one
-        # kernel for all of them, where each field's own from_numpy / f[None] = compiles one
+        # kernel for all of them, where each field's own from_numpy / f[None] = compiles one;
+        # no kernel writes them, so a partial upload needs no read-back (host_written)
         names = ("bg", "n_seg", "seg", "csph", "cbox", "cpl", "cmov", "cmov_pose",
                  "eye", "axes", "focal", "inv_focal", "light", "fog_z")
-        self._uniforms = FieldPack({k: getattr(self, k) for k in names if getattr(self, k, None) is not None})
+        self._uniforms = FieldPack({k: getattr(self, k) for k in names if getattr(self, k, None) is not None},
+                                   host_written=True)
         self.upload(**init)
         self.shape_colliders = [c for c in colliders or () if getattr(c, "type", None) in ("mesh", "polygon")]
 
