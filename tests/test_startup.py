@@ -52,10 +52,14 @@ def test_interrupted_run_writes_the_cache(tmp_path):
     so the next run loads them instead of compiling them again."""
     cache = tmp_path / "cache"
     out = tmp_path / "run"
-    env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(cache))
+    # PYTHONFAULTHANDLER: should the run not end after the signal, SIGABRT makes it print every
+    # thread's Python stack, which the failure shows (it hung once on a loaded CI-sized machine)
+    env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(cache), PYTHONFAULTHANDLER="1")
     cmd = [sys.executable, "-m", "taichi_apic"] + run_args("jelly_drop_2d.toml", out)
     cmd[cmd.index("--frames") + 1] = "100000"    # cannot finish before the signal, however fast frames come
-    p = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    err = tmp_path / "stderr.txt"
+    with open(err, "w") as err_f:
+        p = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=err_f)
     deadline = time.time() + 120
     try:
         while time.time() < deadline and p.poll() is None:
@@ -63,11 +67,16 @@ def test_interrupted_run_writes_the_cache(tmp_path):
                 break
             time.sleep(0.05)
         p.send_signal(signal.SIGINT)
-        rc = p.wait(timeout=120)
+        try:
+            rc = p.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            p.send_signal(signal.SIGABRT)
+            p.wait(timeout=30)
+            pytest.fail("no exit 120 s after SIGINT; the run's stacks:\n" + err.read_text()[-6000:])
     finally:
         if p.poll() is None:
             p.kill()
-    assert rc == 130
+    assert rc == 130, err.read_text()[-2000:]
     assert any(files for _, _, files in os.walk(cache)), "the interrupted run wrote no cache"
     rc, log, compiled, cached = cli(run_args("jelly_drop_2d.toml", tmp_path / "b"), cache)
     assert rc == 0, log[-2000:]
