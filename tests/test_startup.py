@@ -48,19 +48,42 @@ def test_second_process_compiles_no_kernel(scene, tmp_path):
     assert "kernels: loading from Taichi's cache" in log
 
 
+def _sigint_as_in_a_terminal():
+    """The child's SIGINT as a shell gives it: default action, not blocked.  An ignored SIGINT
+    is inherited across exec, and Python then installs no handler, so Ctrl-C does nothing: in
+    three full-suite runs (two xdist workers) both SIGINTs sent here were lost while the run went
+    on writing frames, never when the test ran alone; run from a process that ignores SIGINT,
+    the test without this reset fails the same way, and with it passes."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
+
+
+def _signal_state(pid) -> str:
+    """The signal masks (SigBlk, SigIgn, SigCgt) of this process and of ``pid``, from /proc."""
+    out = []
+    for who, path in (("test", "/proc/self/status"), ("run", f"/proc/{pid}/status")):
+        try:
+            with open(path) as f:
+                out.append(who + " " + " ".join(ln.strip() for ln in f if ln.startswith(("SigBlk", "SigIgn", "SigCgt"))))
+        except OSError as e:
+            out.append(f"{who}: {e}")
+    return "; ".join(out)
+
+
 def test_interrupted_run_writes_the_cache(tmp_path):
     """Ctrl-C (SIGINT) mid-run: exit 130, and the kernels compiled until then are on disk,
     so the next run loads them instead of compiling them again."""
     cache = tmp_path / "cache"
     out = tmp_path / "run"
     # PYTHONFAULTHANDLER: should the run not end after the signal, SIGABRT makes it print every
-    # thread's Python stack, which the failure shows (it hung once on a loaded CI-sized machine)
+    # thread's Python stack, which the failure shows
     env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(cache), PYTHONFAULTHANDLER="1")
     cmd = [sys.executable, "-m", "taichi_apic"] + run_args("jelly_drop_2d.toml", out)
     cmd[cmd.index("--frames") + 1] = "100000"    # cannot finish before the signal, however fast frames come
     err = tmp_path / "stderr.txt"
     with open(err, "w") as err_f:
-        p = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=err_f)
+        p = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=err_f,
+                             preexec_fn=_sigint_as_in_a_terminal)
     deadline = time.time() + 120
     try:
         while time.time() < deadline and p.poll() is None:
@@ -71,18 +94,18 @@ def test_interrupted_run_writes_the_cache(tmp_path):
         try:
             rc = p.wait(timeout=30)
         except subprocess.TimeoutExpired:
-            # In full-suite runs on a loaded 2-vCPU machine the first SIGINT has been lost: the
-            # run was still writing frames 120 s later (its stack, from the SIGABRT below, was in
-            # the PNG writer).  Not reproduced alone; a user presses Ctrl-C again, and so does
-            # this test, whose subject is the cache an interrupted run leaves.
-            warnings.warn("the run did not exit within 30 s of the first SIGINT; sent a second")
+            # a user presses Ctrl-C again, and so does this test, whose subject is the cache an
+            # interrupted run leaves
+            warnings.warn("the run did not exit within 30 s of the first SIGINT; sent a second; "
+                          + _signal_state(p.pid))
             p.send_signal(signal.SIGINT)
             try:
                 rc = p.wait(timeout=90)
             except subprocess.TimeoutExpired:
+                state = _signal_state(p.pid)
                 p.send_signal(signal.SIGABRT)
                 p.wait(timeout=30)
-                pytest.fail("no exit after two SIGINTs; the run's stacks:\n" + err.read_text()[-6000:])
+                pytest.fail(f"no exit after two SIGINTs ({state}); the run's stacks:\n" + err.read_text()[-6000:])
     finally:
         if p.poll() is None:
             p.kill()
