@@ -264,12 +264,10 @@ class Transfer:
         are all of its rows, so a collocated group's P2G is unchanged."""
         if ti.static(tuple(comps) == tuple(range(M.get_shape()[0]))):
             return M
+        elif ti.static(len(M.get_shape()) == 1):
+            return ti.Vector([M[a] for a in ti.static(comps)])
         else:
-            if ti.static(len(M.get_shape()) == 1):
-                return ti.Vector([M[a] for a in ti.static(comps)])
-            else:
-                return ti.Matrix([[M[a, d] for d in ti.static(range(M.get_shape()[1]))]
-                                  for a in ti.static(comps)])
+            return ti.Matrix([[M[a, d] for d in ti.static(range(M.get_shape()[1]))] for a in ti.static(comps)])
 
     @ti.func
     def times_offset(self, M: ti.template(), off: ti.template()):

@@ -12,7 +12,6 @@ import signal
 import subprocess
 import sys
 import time
-import warnings
 
 import pytest
 
@@ -51,9 +50,9 @@ def test_second_process_compiles_no_kernel(scene, tmp_path):
 def _sigint_as_in_a_terminal():
     """The child's SIGINT as a shell gives it: default action, not blocked.  An ignored SIGINT
     is inherited across exec, and Python then installs no handler, so Ctrl-C does nothing: in
-    three full-suite runs (two xdist workers) both SIGINTs sent here were lost while the run went
-    on writing frames, never when the test ran alone; run from a process that ignores SIGINT,
-    the test without this reset fails the same way, and with it passes."""
+    every full-suite run (two xdist workers) of 24 December the SIGINT sent here was lost while
+    the run went on writing frames, never when the test ran alone; run from a process that
+    ignores SIGINT, the test without this reset fails the same way, and with it passes."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
 
@@ -92,20 +91,12 @@ def test_interrupted_run_writes_the_cache(tmp_path):
             time.sleep(0.05)
         p.send_signal(signal.SIGINT)
         try:
-            rc = p.wait(timeout=30)
+            rc = p.wait(timeout=120)
         except subprocess.TimeoutExpired:
-            # a user presses Ctrl-C again, and so does this test, whose subject is the cache an
-            # interrupted run leaves
-            warnings.warn("the run did not exit within 30 s of the first SIGINT; sent a second; "
-                          + _signal_state(p.pid))
-            p.send_signal(signal.SIGINT)
-            try:
-                rc = p.wait(timeout=90)
-            except subprocess.TimeoutExpired:
-                state = _signal_state(p.pid)
-                p.send_signal(signal.SIGABRT)
-                p.wait(timeout=30)
-                pytest.fail(f"no exit after two SIGINTs ({state}); the run's stacks:\n" + err.read_text()[-6000:])
+            state = _signal_state(p.pid)
+            p.send_signal(signal.SIGABRT)
+            p.wait(timeout=30)
+            pytest.fail(f"no exit 120 s after SIGINT ({state}); the run's stacks:\n" + err.read_text()[-6000:])
     finally:
         if p.poll() is None:
             p.kill()

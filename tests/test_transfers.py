@@ -6,8 +6,8 @@ round-off; PIC keeps about 0.71 of it (it loses ~(dx/R)^2 per trip);
 FLIP with alpha = 0 is PIC.
 """
 import numpy as np
-import taichi as ti
 import pytest
+import taichi as ti
 
 from taichi_apic.simulation import Simulation
 from taichi_apic.studies.round_trips import round_trip
