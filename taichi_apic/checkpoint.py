@@ -56,38 +56,41 @@ class CheckpointError(Exception):
     """A checkpoint that cannot be read or does not fit the simulation (one line)."""
 
 
-@ti.data_oriented
 class Snapshot:
     """A copy of the state on the device, taken at each frame boundary (``take``).
 
     The last good frame is always at hand: when the guard stops a run, or Ctrl-C lands
-    in the middle of a frame, the checkpoint is written from here.  One kernel copies
-    every field (``copy_from`` per field would compile one copy kernel per field), and one
-    more brings the copies to the host (``FieldPack``).
+    in the middle of a frame, the checkpoint is written from here.  One ``FieldPack``
+    kernel writes every field's bits into one buffer on the device, and one copy brings the
+    buffer to the host: Taichi's ndarray copy, whose compiled kernel names no field, so every
+    scene and run shares it (a copy kernel of the state's fields, then a pack kernel of the
+    copies, compiled anew for each scene, did this before).  A state of more than 2^31 words
+    (8 GiB) is copied into fields of its own, field by field.
     """
 
     def __init__(self, sim):
         self.sim = sim
         self.fields = sim.solver.state_fields()
         self.names = list(self.fields)
-        self.src = [self.fields[k] for k in self.names]
-        self.dst = [clone_field(f) for f in self.src]
-        self.copies = dict(zip(self.names, self.dst))
-        self.host = FieldPack(self.copies)
+        self.pack = FieldPack(self.fields)
+        if self.pack.one_kernel:
+            self.buf = ti.ndarray(ti.u32, self.pack.words)
+            self.copies = None
+        else:
+            self.buf = None
+            self.copies = {k: clone_field(f) for k, f in self.fields.items()}
         self.clock = None
         self.extra = {}
 
-    @ti.kernel
-    def copy_all(self):
-        for k in ti.static(range(len(self.src))):
-            if ti.static(len(self.src[k].shape) == 0):
-                self.dst[k][None] = self.src[k][None]
-            else:
-                for I in ti.grouped(self.src[k]):
-                    self.dst[k][I] = self.src[k][I]
+    def _copy(self):
+        if self.buf is not None:
+            self.pack.pack_into(self.buf)
+        else:
+            for k, f in self.fields.items():
+                self.copies[k].copy_from(f)
 
     def take(self, **extra):
-        self.copy_all()
+        self._copy()
         self.clock = self.sim.clock_state()
         self.extra = dict(extra)
 
@@ -96,7 +99,9 @@ class Snapshot:
         return None if self.clock is None else self.clock["frame"]
 
     def arrays(self) -> Dict[str, np.ndarray]:
-        return self.host.to_numpy()
+        if self.buf is not None:
+            return self.pack.views(self.buf.to_numpy())
+        return {k: f.to_numpy() for k, f in self.copies.items()}
 
 
 # --------------------------------------------------------------------------- files

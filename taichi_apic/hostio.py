@@ -8,6 +8,10 @@ moves a fixed set of fields through one flat buffer of 32-bit words instead: one
 kernel writes every field's bits into it, one ``unpack`` kernel reads them back, so the
 whole set costs two kernels (compiled once per process, like any other).
 
+Fields of one shape share one loop: Taichi compiles each top-level loop of a kernel into a
+task of its own (about 17 ms each on a cold start, beside some 30 ms a kernel), so a set of
+eight particle fields packs in one task, not eight.
+
 Values travel bit for bit (``ti.bit_cast``; 64-bit values as two words, low word first, so
 the buffer views as float64 on a little-endian host).  The NumPy arrays have the shapes
 ``to_numpy`` gives: the field's shape, then (n,) for a vector field, (n, m) for a matrix.
@@ -52,6 +56,14 @@ class _Slot:
         return part.reshape(self.shape + self.comps)
 
 
+class _Group:
+    """The fields of one shape: one loop over their common index space."""
+
+    def __init__(self, shape, slots):
+        self.shape, self.slots = shape, tuple(slots)
+        self.strides = slots[0].strides
+
+
 @ti.data_oriented
 class FieldPack:
     """A fixed set of fields (name -> Taichi field) read and written together.
@@ -74,6 +86,12 @@ class FieldPack:
             offset += slot.words
         self.words = offset
         self.by_name = {s.name: s for s in self.slots}
+        by_shape = {}
+        for s in self.slots:
+            if s.shape:
+                by_shape.setdefault(s.shape, []).append(s)
+        self.scalars = tuple(s for s in self.slots if not s.shape)          # 0-d: serial code
+        self.groups = tuple(_Group(shape, slots) for shape, slots in by_shape.items())
         self.one_kernel = 0 < self.words <= _WORDS_MAX
         self.host_written = bool(host_written)
         self._written = None        # host_written: the buffer last unpacked
@@ -110,16 +128,25 @@ class FieldPack:
 
     @ti.kernel
     def _pack(self, buf: ti.types.ndarray(dtype=ti.u32, ndim=1)):
-        for k in ti.static(range(len(self.slots))):
-            self._pack_slot(buf, self.slots[k])
+        for k in ti.static(range(len(self.scalars))):
+            self._pack_scalar(buf, self.scalars[k])
+        for g in ti.static(range(len(self.groups))):
+            self._pack_group(buf, self.groups[g])
 
     @ti.func
-    def _pack_slot(self, buf: ti.template(), s: ti.template()):
-        if ti.static(len(s.shape) == 0):
-            self._pack_element(buf, s.field[None], s.offset, s)
-        else:
-            for I in ti.grouped(s.field):
-                self._pack_element(buf, s.field[I], s.offset + self._element(I, s.strides) * s.per_element, s)
+    def _pack_group(self, buf: ti.template(), g: ti.template()):
+        for I in ti.grouped(ti.ndrange(*g.shape)):
+            e = self._element(I, g.strides)
+            for k in ti.static(range(len(g.slots))):
+                self._pack_at(buf, g.slots[k], I, e)
+
+    @ti.func
+    def _pack_scalar(self, buf: ti.template(), s: ti.template()):
+        self._pack_element(buf, s.field[None], s.offset, s)
+
+    @ti.func
+    def _pack_at(self, buf: ti.template(), s: ti.template(), I, e):
+        self._pack_element(buf, s.field[I], s.offset + e * s.per_element, s)
 
     @ti.func
     def _pack_element(self, buf: ti.template(), value, w, s: ti.template()):
@@ -135,16 +162,25 @@ class FieldPack:
 
     @ti.kernel
     def _unpack(self, buf: ti.types.ndarray(dtype=ti.u32, ndim=1)):
-        for k in ti.static(range(len(self.slots))):
-            self._unpack_slot(buf, self.slots[k])
+        for k in ti.static(range(len(self.scalars))):
+            self._unpack_scalar(buf, self.scalars[k])
+        for g in ti.static(range(len(self.groups))):
+            self._unpack_group(buf, self.groups[g])
 
     @ti.func
-    def _unpack_slot(self, buf: ti.template(), s: ti.template()):
-        if ti.static(len(s.shape) == 0):
-            s.field[None] = self._value(buf, s.offset, s)
-        else:
-            for I in ti.grouped(s.field):
-                s.field[I] = self._value(buf, s.offset + self._element(I, s.strides) * s.per_element, s)
+    def _unpack_group(self, buf: ti.template(), g: ti.template()):
+        for I in ti.grouped(ti.ndrange(*g.shape)):
+            e = self._element(I, g.strides)
+            for k in ti.static(range(len(g.slots))):
+                self._unpack_at(buf, g.slots[k], I, e)
+
+    @ti.func
+    def _unpack_scalar(self, buf: ti.template(), s: ti.template()):
+        s.field[None] = self._value(buf, s.offset, s)
+
+    @ti.func
+    def _unpack_at(self, buf: ti.template(), s: ti.template(), I, e):
+        s.field[I] = self._value(buf, s.offset + e * s.per_element, s)
 
     @ti.func
     def _value(self, buf: ti.template(), w, s: ti.template()):
@@ -168,6 +204,17 @@ class FieldPack:
             return {s.name: s.field.to_numpy() for s in self.slots}
         buf = np.empty(self.words, np.uint32)
         self._pack(buf)
+        return self.views(buf)
+
+    def pack_into(self, buf):
+        """Every field's words into ``buf`` (a ``ti.ndarray(ti.u32, words)`` on the device,
+        or a NumPy array): one kernel launch."""
+        if not self.one_kernel:
+            raise ValueError(f"{self.words} words do not fit one buffer; allowed: at most {_WORDS_MAX}")
+        self._pack(buf)
+
+    def views(self, buf: np.ndarray) -> Dict[str, np.ndarray]:
+        """{name: array} viewing the words ``pack_into`` wrote (``buf`` on the host)."""
         return {s.name: s.view(buf) for s in self.slots}
 
     def from_numpy(self, arrays: Dict[str, np.ndarray]):

@@ -57,6 +57,37 @@ def reference(tmp_path_factory):
     return out
 
 
+@pytest.mark.kernel_profiler
+def test_a_snapshot_keeps_the_frame_it_took_bit_for_bit_in_one_launch():
+    """take() copies the whole state (particles, binning, grid velocity) in one kernel launch;
+    after the run has moved on, arrays() gives the state of the frame it took, bit for bit
+    against Taichi's own per-field copies made at that frame."""
+    import re
+    import taichi as ti
+    from taichi.lang import impl
+    from taichi_apic.scene.loader import apply_overrides, load_scene
+    from taichi_apic.simulation import Simulation
+    sim = Simulation(apply_overrides(load_scene(SCENE), grid=32))
+    snap = ckpt.Snapshot(sim)
+    sim.advance_frame()
+    fields = sim.solver.state_fields()
+    want = {k: f.to_numpy() for k, f in fields.items()}
+    assert {"x", "v", "C", "F", "grid_v", "bin_row0"} <= set(want)
+    ti.sync()
+    ti.profiler.clear_kernel_profiler_info()
+    snap.take()
+    ti.sync()
+    assert {re.sub(r"_c\d+_\d+_kernel_\d+_.*$", "", r.name)
+            for r in impl.get_runtime().prog.get_kernel_profiler_records()} == {"_pack"}
+    sim.advance_frame()
+    assert not np.array_equal(fields["x"].to_numpy(), want["x"])      # the state moved on
+    got = snap.arrays()
+    assert set(got) == set(want) and snap.frame == 1
+    for k in want:
+        assert got[k].dtype == want[k].dtype and got[k].shape == want[k].shape, k
+        assert got[k].tobytes() == want[k].tobytes(), k
+
+
 def test_checkpoints_are_written_and_round_trip(reference):
     found = ckpt.list_checkpoints(reference)
     assert [k for k, _ in found] == [0, 10]        # every 10 frames (and frame 0), the newest 2 kept

@@ -127,3 +127,34 @@ def test_a_host_written_pack_fills_a_partial_set_from_what_it_wrote_without_a_pa
     assert np.array_equal(fs["m"].to_numpy(), np.arange(9))
     for k in ("x", "C", "s", "v0", "u", "M0"):
         assert same_bits(fs[k].to_numpy(), want[k].astype(fs[k].to_numpy().dtype)), k
+
+
+def test_fields_of_one_shape_share_one_loop_each_way():
+    """Taichi compiles each top-level loop of a kernel into a task of its own: eight particle
+    fields and two grid fields of another shape pack in two loops, three 0-d fields in one
+    serial task, each way, and every value arrives bit for bit."""
+    fs = {f"p{k}": ti.Vector.field(2, ti.f32, 16) for k in range(8)}
+    fs.update({"g0": ti.field(ti.f64, (3, 5)), "g1": ti.Matrix.field(2, 2, ti.i32, (3, 5)),
+               "s0": ti.field(ti.f32, ()), "s1": ti.field(ti.i64, ()), "s2": ti.Vector.field(3, ti.f64, ())})
+    pack = FieldPack(fs)
+    rng = np.random.default_rng(5)
+    want = {}
+    for k, f in fs.items():
+        dtype = f.to_numpy().dtype
+        a = rng.standard_normal(pack.shape(k)) * 1e3
+        want[k] = a.astype(dtype) if dtype.kind == "f" else np.round(a).astype(dtype)
+
+    def tasks(action):
+        ti.sync()
+        ti.profiler.clear_kernel_profiler_info()
+        action()
+        ti.sync()
+        return sorted(re.search(r"_kernel_\d+_(\w+)$", r.name).group(1)
+                      for r in impl.get_runtime().prog.get_kernel_profiler_records())
+    assert tasks(lambda: pack.from_numpy(want)) == ["range_for", "range_for", "serial"]
+    for k, f in fs.items():
+        assert same_bits(f.to_numpy(), want[k]), k
+    got = {}
+    assert tasks(lambda: got.update(pack.to_numpy())) == ["range_for", "range_for", "serial"]
+    for k in fs:
+        assert same_bits(got[k], want[k]), k
