@@ -426,17 +426,11 @@ class Rasterizer:
         radius = float(radius)
         if not (math.isfinite(radius) and radius >= 0):
             raise ValueError(f"radius must be a finite non-negative length, got {radius!r}")
-        if n > 0:
-            self._load(n, x, color)
-        self._clear()
-        if self.dim == 2:
-            r_px = max(radius * self.scale, MIN_RADIUS_PX)
-            self._splat_discs(n, r_px)
-        else:
-            self._splat_spheres(n, radius, False)
-            self._splat_spheres(n, radius, True)
-        self._compose(radius)
-        img = self.rgb.to_numpy()
+        if n == 0:                            # the kernel takes arrays of at least one row
+            x, color = np.zeros((1, self.dim), np.float32), np.zeros((1, 3), np.float32)
+        r_px = max(radius * self.scale, MIN_RADIUS_PX) if self.dim == 2 else 0.0
+        img = np.empty((self.height, self.width, 3), np.float32)
+        self._draw(n, x, color, r_px, radius, img)
         return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
     # ------------------------------------------------------------------ colliders
@@ -654,8 +648,31 @@ class Rasterizer:
 
     # ------------------------------------------------------------------ kernels
     @ti.kernel
+    def _draw(self, n: I32, x: ti.types.ndarray(dtype=F32, ndim=2), color: ti.types.ndarray(dtype=F32, ndim=2),
+              r_px: F32, radius: F32, img: ti.types.ndarray(dtype=F32, ndim=3)):
+        """A whole frame in one kernel (one compiled kernel, not five, on a cold start): load the
+        particles, clear the buffers, splat (2D discs; 3D spheres, depth pass then claim pass),
+        compose into ``img`` (H, W, 3)."""
+        self._load_body(n, x, color)
+        self._clear_body()
+        if ti.static(self.dim == 2):
+            self._splat_discs(n, r_px)
+        else:
+            self._splat_spheres(n, radius, False)
+            self._splat_spheres(n, radius, True)
+        self._compose(radius, img)
+
+    @ti.kernel
     def _load(self, n: I32, x: ti.types.ndarray(dtype=F32, ndim=2),
               color: ti.types.ndarray(dtype=F32, ndim=2)):
+        self._load_body(n, x, color)
+
+    @ti.kernel
+    def _clear(self):
+        self._clear_body()
+
+    @ti.func
+    def _load_body(self, n, x: ti.template(), color: ti.template()):
         """Copy the first n particle positions and colours into the fields."""
         for p in range(n):
             for d in ti.static(range(self.dim)):
@@ -663,8 +680,8 @@ class Rasterizer:
             for k in ti.static(range(3)):
                 self.color[p][k] = color[p, k]
 
-    @ti.kernel
-    def _clear(self):
+    @ti.func
+    def _clear_body(self):
         """Reset the per-pixel accumulators (2D) or depth buffer, owners and shadow map (3D)."""
         for r, c in self.rgb:
             if ti.static(self.dim == 2):
@@ -713,8 +730,8 @@ class Rasterizer:
         return ti.Vector([F32(self.origin[0]) + s * x[0],
                           F32(self._hf) - (F32(self.origin[1]) + s * x[1])])
 
-    @ti.kernel
-    def _splat_discs(self, n: I32, r_px: F32):
+    @ti.func
+    def _splat_discs(self, n, r_px):
         """2D discs: per pixel of each disc's bounding square, coverage a = clamp(r - d + 1/2, 0, 1)
         and optical depth tau = -ln(1 - a) go into fixed-point sums of tau and tau * colour."""
         for p in range(n):
@@ -802,8 +819,8 @@ class Rasterizer:
                        x[ti.static(self.plane_axes[1])] - s * L[ti.static(self.plane_axes[1])]])
         return u / F32(self.shadow_cell)
 
-    @ti.kernel
-    def _splat_spheres(self, n: I32, radius: F32, claim: ti.template()):
+    @ti.func
+    def _splat_spheres(self, n, radius, claim: ti.template()):
         """3D sphere impostors over each sphere's screen bounding box.  claim=False: pass 1,
         atomic_min of the hit depth bits into the depth buffer (and the floor shadow map).
         claim=True: pass 2, particles whose depth equals the stored minimum take the pixel
@@ -950,9 +967,9 @@ class Rasterizer:
         line = ti.Vector([F32(LINE_COLOR[0]), F32(LINE_COLOR[1]), F32(LINE_COLOR[2])])
         return out * (F32(1.0) - alpha) + line * alpha
 
-    @ti.kernel
-    def _compose(self, radius: F32):
-        """Final colour per pixel.  2D: alpha = 1 - exp(-sum tau) of the mean colour
+    @ti.func
+    def _compose(self, radius, img: ti.template()):
+        """Final colour per pixel (into ``rgb`` and ``img``).  2D: alpha = 1 - exp(-sum tau) of the mean colour
         sum(tau c) / sum(tau) over the background.  3D: the winning sphere, else the floor,
         else the background.  Both: the domain outline on top."""
         for r, c in self.rgb:
@@ -977,7 +994,10 @@ class Rasterizer:
                         z_here = cz                 # out: the baked collider colour
                     elif fz > 0:
                         out, z_here = fcol, fz
-            self.rgb[r, c] = self._outline(out, r, c, z_here)
+            out = self._outline(out, r, c, z_here)
+            self.rgb[r, c] = out
+            for k in ti.static(range(3)):
+                img[r, c, k] = out[k]
 
 
 class _Camera:
