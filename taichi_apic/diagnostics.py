@@ -26,9 +26,9 @@ whole polynomial velocity field carries kinetic_energy + affine_kinetic_energy.
 
 import math
 
-import numpy as np
 import taichi as ti
 
+from taichi_apic.hostio import FieldPack
 from taichi_apic.stencil import BSpline
 
 COLUMNS = ["frame", "time", "dt", "substeps", "mass", "momentum_x", "momentum_y", "momentum_z",
@@ -74,25 +74,19 @@ class Diagnostics:
         self.stencil = BSpline(tr.stencil.order, self.dim, ti.f64) if tr is not None else None
         self.channels = [(tuple(g.offset), tuple(g.components)) for g in tr.layout.groups] if tr is not None else []
         self.dx = float(solver.dx)
-        # the sums come back in the reduction's own launch, written into one float64 array at
-        # its end (no reader kernel per scalar, nor a pack kernel of the scalars)
-        self.layout = (("mass", 1), ("P", self.dim), ("L", nL), ("KE", 1), ("KEa", 1), ("EE", 1),
-                       ("PE", 1), ("vmax", 1), ("bad", 1))
-        self.n_out = sum(n for _, n in self.layout)
+        # the sums come back in the reduction's own launch (its last task packs them), with no
+        # reader kernel per scalar nor a pack kernel of the scalars
+        self.results = FieldPack({"mass": self.mass, "P": self.P, "L": self.L, "KE": self.KE, "KEa": self.KEa,
+                                  "EE": self.EE, "PE": self.PE, "vmax": self.vmax, "bad": self.bad})
 
     def sums(self) -> dict:
-        """The reductions over the live particles now: {name: float, or a list for P and L}
-        (bad, the count of non-finite particles, exact as a float64)."""
-        out = np.empty(self.n_out, np.float64)
-        self.reduce(out)
-        r, k = {}, 0
-        for name, n in self.layout:
-            r[name] = out[k].item() if name not in ("P", "L") else out[k:k + n].tolist()
-            k += n
-        return r
+        """The reductions over the live particles now: {name: number, or a list for P and L}."""
+        buf = self.results.buffer()
+        self.reduce(buf)
+        return self.results.read(buf)
 
     @ti.kernel
-    def reduce(self, out: ti.types.ndarray(dtype=ti.f64, ndim=1)):
+    def reduce(self, out: ti.types.ndarray(dtype=ti.u32, ndim=1)):
         self.mass[None] = 0
         self.P[None] = ti.zero(self.P[None])
         self.L[None] = ti.zero(self.L[None])
@@ -104,16 +98,7 @@ class Diagnostics:
         self.bad[None] = 0
         for p in range(self.state.live()):
             self.add_particle(p)
-        k = 0
-        for f in ti.static((self.mass, self.P, self.L, self.KE, self.KEa, self.EE, self.PE, self.vmax)):
-            if ti.static(isinstance(f, ti.MatrixField)):
-                for c in ti.static(range(f.n)):
-                    out[k] = f[None][c]
-                    k += 1
-            else:
-                out[k] = f[None]
-                k += 1
-        out[k] = ti.cast(self.bad[None], ti.f64)
+        self.results.write(out)
 
     @ti.func
     def add_particle(self, p):

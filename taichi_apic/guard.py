@@ -135,7 +135,7 @@ class ParticleScan:
         names = ("n_bad", "first_bad", "n_out", "out_max", "worst_out", "v2max", "fastest", "detF", "Jw",
                  "n_solid", "n_water", "n_inverted", "first_inverted", "n_Jp_bad", "Jp_min", "lowest_Jp",
                  "n_J_bad", "lowest_J")
-        self.results = FieldPack({k: getattr(self, k) for k in names})   # read back in one copy
+        self.results = FieldPack({k: getattr(self, k) for k in names})   # written back by scan itself
 
     @ti.func
     def particle_nonfinite(self, p):
@@ -184,7 +184,7 @@ class ParticleScan:
         return self.state.live()
 
     @ti.kernel
-    def scan(self):
+    def scan(self, out: ti.types.ndarray(dtype=ti.u32, ndim=1)):
         self.n_bad[None] = 0
         self.first_bad[None] = self.n
         self.n_out[None] = 0
@@ -260,10 +260,12 @@ class ParticleScan:
                         water = not self.solid(p)
                     if water and ti.cast(self.s.J[p], ti.f64) == self.Jw[None][0]:
                         ti.atomic_min(self.lowest_J[None], p)
+        self.results.write(out)
 
     def run(self) -> dict:
-        self.scan()
-        r = self.results.read()
+        buf = self.results.buffer()
+        self.scan(buf)
+        r = self.results.read(buf)
         dF, Jw = r["detF"], r["Jw"]
         return {"nonfinite": int(r["n_bad"]), "first_nonfinite": int(r["first_bad"]),
                 "outside": int(r["n_out"]), "outside_by": float(r["out_max"]),

@@ -128,6 +128,13 @@ class FieldPack:
 
     @ti.kernel
     def _pack(self, buf: ti.types.ndarray(dtype=ti.u32, ndim=1)):
+        self.write(buf)
+
+    @ti.func
+    def write(self, buf: ti.template()):
+        """The pack kernel's body, for a kernel that hands its own results back in its own
+        launch: called last in it, with its u32 ndarray argument of ``words`` words (read on
+        the host with ``views`` or ``read``), no kernel of the pack's is compiled."""
         for k in ti.static(range(len(self.scalars))):
             self._pack_scalar(buf, self.scalars[k])
         for g in ti.static(range(len(self.groups))):
@@ -244,9 +251,14 @@ class FieldPack:
         if self.host_written:
             self._written = buf
 
-    def read(self) -> Dict[str, object]:
-        """The 0-d fields as Python numbers (a 0-d vector or matrix as nested lists)."""
+    def buffer(self) -> np.ndarray:
+        """A host buffer for a kernel that ends with ``write``."""
+        return np.empty(self.words, np.uint32)
+
+    def read(self, buf: np.ndarray = None) -> Dict[str, object]:
+        """The fields as Python numbers (a vector or matrix, or a field with a shape, as nested
+        lists): read now, or from the words a kernel ending with ``write`` put in ``buf``."""
         out = {}
-        for name, a in self.to_numpy().items():
+        for name, a in (self.to_numpy() if buf is None else self.views(buf)).items():
             out[name] = a.item() if a.ndim == 0 else a.tolist()
         return out

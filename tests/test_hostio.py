@@ -158,3 +158,38 @@ def test_fields_of_one_shape_share_one_loop_each_way():
     assert tasks(lambda: got.update(pack.to_numpy())) == ["range_for", "range_for", "serial"]
     for k in fs:
         assert same_bits(got[k], want[k]), k
+
+
+@ti.data_oriented
+class _Tally:
+    """A reduction that ends by packing its results: the host reads them from the kernel's own
+    output array."""
+
+    def __init__(self):
+        self.total = ti.field(ti.f64, ())
+        self.hist = ti.field(ti.i32, 4)
+        self.results = FieldPack({"total": self.total, "hist": self.hist})
+
+    @ti.kernel
+    def run(self, x: ti.types.ndarray(dtype=ti.f64, ndim=1), out: ti.types.ndarray(dtype=ti.u32, ndim=1)):
+        self.total[None] = 0
+        for i in range(4):
+            self.hist[i] = 0
+        for i in range(x.shape[0]):
+            self.total[None] += x[i]
+            ti.atomic_add(self.hist[i % 4], 1)
+        self.results.write(out)
+
+
+def test_a_kernel_ending_with_write_hands_its_results_back_in_its_own_launch():
+    t = _Tally()
+    buf = t.results.buffer()
+    ti.sync()
+    ti.profiler.clear_kernel_profiler_info()
+    t.run(np.arange(10, dtype=np.float64) * 0.5, buf)
+    ti.sync()
+    assert {re.sub(r"_c\d+_\d+_kernel_\d+_.*$", "", r.name)
+            for r in impl.get_runtime().prog.get_kernel_profiler_records()} == {"run"}
+    r = t.results.read(buf)
+    assert r == {"total": 22.5, "hist": [3, 3, 2, 2]}
+    assert type(r["total"]) is float and all(type(c) is int for c in r["hist"])
