@@ -119,3 +119,26 @@ def test_binned_p2g_matches_atomic_p2g():
     kb = np.lexsort((xb[:, 1], xb[:, 0]))
     assert np.max(np.abs(xa[ka] - xb[kb])) < 1e-9
     assert runs["binned"][1].solver.binning.sorts >= 1
+
+
+def test_a_rendered_frame_is_one_kernel_and_a_diagnostics_row_one_more():
+    """Each kernel costs its own compile on a cold start: a rendered particle frame (load,
+    clear, splat, compose, the image out) is the one kernel ``_draw`` in 2D and 3D, and a
+    diagnostics row is the reduction alone, its sums handed back in its own launch."""
+    from taichi_apic.outputs import FrameRenderer
+
+    def launched(action):
+        ti.sync()
+        ti.profiler.clear_kernel_profiler_info()
+        action()
+        ti.sync()
+        return {re.sub(r"_c\d+_\d+_kernel_\d+_.*$", "", r.name)
+                for r in impl.get_runtime().prog.get_kernel_profiler_records()}
+    for name in ("jelly_drop_2d.toml", "jelly_3d.toml"):
+        sc = apply_overrides(scene(name, grid=16), res=(40, 30))
+        sim = Simulation(sc)
+        renderer = FrameRenderer(sc, sim.capacity)
+        parts = sim.particles()
+        renderer.render(parts)                      # the first frame uploads the constants
+        assert launched(lambda: renderer.render(parts)) == {"_draw"}, name
+        assert launched(sim.diagnostics) == {"reduce"}, name
