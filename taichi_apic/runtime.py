@@ -9,6 +9,7 @@ from __future__ import annotations
 import ast
 import atexit
 import functools
+import inspect
 import linecache
 import os
 import sys
@@ -32,6 +33,11 @@ def _lean_taichi_frontend():
        keep file, line, code and carets.
     2. A ti.func's source is read and re-flowed at every call site: once per function now.
     3. The class-body test of each decorator: the frame's source line, not inspect.
+    4. A ti.func's source is parsed again at every call site it is inlined into (840 parses,
+       a tenth of a warm toy 2D start): once per function now.  Taichi's transformer only
+       annotates an inlined function's tree (``node.ptr``, set on each node as it is built,
+       before anything reads it), so one tree serves every call site; the kernels' IR, and
+       so their cache keys, are the same with and without this (tests/test_startup.py).
     """
     try:
         from taichi.lang.ast import ast_transformer_utils as atu
@@ -86,6 +92,51 @@ def _lean_taichi_frontend():
 
         _inside_class._lean = True
         ki._inside_class = _inside_class
+    # 4: one parse per ti.func (kernels and real functions keep Taichi's own path: a kernel's
+    # tree loses its arguments as it is transformed)
+    get_tree = getattr(ki, "_get_tree_and_ctx", None)
+    expected = ["self", "excluded_parameters", "is_kernel", "arg_features", "args", "ast_builder",
+                "is_real_function"]
+    if get_tree is not None and not getattr(get_tree, "_lean", False) \
+            and list(inspect.signature(get_tree).parameters) == expected \
+            and all(hasattr(ki, n) for n in ("ASTTransformerContext", "_get_global_vars", "getsourcefile",
+                                             "getsourcelines", "transform_tree")):
+        trees, busy = {}, set()
+
+        def _get_tree_and_ctx(self, excluded_parameters=(), is_kernel=True, arg_features=None, args=None,
+                              ast_builder=None, is_real_function=False):
+            if is_kernel or is_real_function:
+                return get_tree(self, excluded_parameters, is_kernel, arg_features, args, ast_builder,
+                                is_real_function)
+            entry = trees.get(self.func)
+            if entry is None or id(entry[0]) in busy:       # (a call inside its own inlining: a tree of its own)
+                src, start_lineno = ki.getsourcelines(self.func)
+                src = [ki.textwrap.fill(line, tabsize=4, width=9999) for line in src]
+                tree = ast.parse(ki.textwrap.dedent("\n".join(src)))
+                tree.body[0].decorator_list = []
+                attrs = [n for n in ast.walk(tree) if isinstance(n, ast.Attribute)]
+                entry = (tree, attrs, src, start_lineno, ki.getsourcefile(self.func))
+                trees.setdefault(self.func, entry)
+            tree, attrs, src, start_lineno, file = entry
+            busy.add(id(tree))
+            for n in attrs:         # the one mark besides ptr Taichi leaves: a matrix method's
+                n.__dict__.pop("caller", None)      # operand, which build_Call reads if present
+            return tree, ki.ASTTransformerContext(
+                excluded_parameters=excluded_parameters, is_kernel=False, func=self,
+                arg_features=arg_features, global_vars=ki._get_global_vars(self.func), argument_data=args,
+                src=src, start_lineno=start_lineno, file=file, ast_builder=ast_builder, is_real_function=False)
+
+        transform = ki.transform_tree
+
+        def transform_tree(tree, ctx):
+            try:
+                return transform(tree, ctx)
+            finally:
+                busy.discard(id(tree))
+
+        _get_tree_and_ctx._lean = True
+        ki._get_tree_and_ctx = _get_tree_and_ctx
+        ki.transform_tree = transform_tree
 
 
 class _MemoTextwrap:

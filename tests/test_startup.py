@@ -18,12 +18,18 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def cli(args, cache, debug=True):
+# the CLI with Taichi's own per-call-site parse of every ti.func (the runtime's one parse per
+# function, ``runtime._lean_taichi_frontend`` item 4, stands aside when it finds this mark)
+TAICHIS_OWN_PARSE = ("import sys, taichi.lang.kernel_impl as ki; ki._get_tree_and_ctx._lean = True; "
+                     "from taichi_apic.cli import main; sys.exit(main(sys.argv[1:]))")
+
+
+def cli(args, cache, debug=True, parse_once=True):
     env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(cache))
     if debug:
         env["TI_LOG_LEVEL"] = "debug"
-    p = subprocess.run([sys.executable, "-m", "taichi_apic"] + args, cwd=ROOT, env=env,
-                       capture_output=True, text=True, timeout=300)
+    cmd = [sys.executable, "-m", "taichi_apic"] if parse_once else [sys.executable, "-c", TAICHIS_OWN_PARSE]
+    p = subprocess.run(cmd + args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     log = p.stdout + p.stderr
     return p.returncode, log, len(re.findall(r"compile_and_cache_kernel", log)), len(re.findall(r"from cache \(", log))
 
@@ -45,6 +51,12 @@ def test_second_process_compiles_no_kernel(scene, tmp_path):
     assert compiled2 == 0, [ln for ln in log.splitlines() if "compile_and_cache_kernel" in ln][:5]
     assert cached2 >= compiled, (cached2, compiled)
     assert "kernels: loading from Taichi's cache" in log
+    # the kernels' IR (their cache key is its hash) is the same when every ti.func call site
+    # parses its source again, as Taichi itself does: a third process doing so compiles nothing
+    rc, log, compiled3, cached3 = cli(run_args(scene, tmp_path / "c"), cache, parse_once=False)
+    assert rc == 0, log[-2000:]
+    assert compiled3 == 0 and cached3 == cached2, \
+        (compiled3, cached3, [ln for ln in log.splitlines() if "compile_and_cache_kernel" in ln][:5])
 
 
 def _sigint_as_in_a_terminal():
