@@ -132,28 +132,40 @@ class FieldPack:
 
     @ti.func
     def write(self, buf: ti.template()):
-        """The pack kernel's body, for a kernel that hands its own results back in its own
-        launch: called last in it, with its u32 ndarray argument of ``words`` words (read on
-        the host with ``views`` or ``read``), no kernel of the pack's is compiled."""
-        for k in ti.static(range(len(self.scalars))):
-            self._pack_scalar(buf, self.scalars[k])
-        for g in ti.static(range(len(self.groups))):
-            self._pack_group(buf, self.groups[g])
+        """The pack kernel's body.  A kernel that hands its own results back calls it last,
+        with a u32 ndarray argument of ``words`` words (``buffer()``); the host reads them with
+        ``read(buf)`` or ``views(buf)``, and no kernel of this pack's is compiled."""
+        self._each(buf, True)
 
     @ti.func
-    def _pack_group(self, buf: ti.template(), g: ti.template()):
+    def _each(self, buf: ti.template(), to_buf: ti.template()):
+        """Every field to the buffer (to_buf) or back: the 0-d fields in one serial task, then
+        one loop per shape."""
+        for k in ti.static(range(len(self.scalars))):
+            self._move(buf, self.scalars[k], 0, 0, to_buf)
+        for g in ti.static(range(len(self.groups))):
+            self._each_in_group(buf, self.groups[g], to_buf)
+
+    @ti.func
+    def _each_in_group(self, buf: ti.template(), g: ti.template(), to_buf: ti.template()):
         for I in ti.grouped(ti.ndrange(*g.shape)):
             e = self._element(I, g.strides)
             for k in ti.static(range(len(g.slots))):
-                self._pack_at(buf, g.slots[k], I, e)
+                self._move(buf, g.slots[k], I, e, to_buf)
 
     @ti.func
-    def _pack_scalar(self, buf: ti.template(), s: ti.template()):
-        self._pack_element(buf, s.field[None], s.offset, s)
-
-    @ti.func
-    def _pack_at(self, buf: ti.template(), s: ti.template(), I, e):
-        self._pack_element(buf, s.field[I], s.offset + e * s.per_element, s)
+    def _move(self, buf: ti.template(), s: ti.template(), I, e, to_buf: ti.template()):
+        """Element I (number e) of slot s: its words into the buffer, or its value out of it."""
+        if ti.static(len(s.shape) == 0):
+            if ti.static(to_buf):
+                self._pack_element(buf, s.field[None], s.offset, s)
+            else:
+                s.field[None] = self._value(buf, s.offset, s)
+        else:
+            if ti.static(to_buf):
+                self._pack_element(buf, s.field[I], s.offset + e * s.per_element, s)
+            else:
+                s.field[I] = self._value(buf, s.offset + e * s.per_element, s)
 
     @ti.func
     def _pack_element(self, buf: ti.template(), value, w, s: ti.template()):
@@ -169,25 +181,7 @@ class FieldPack:
 
     @ti.kernel
     def _unpack(self, buf: ti.types.ndarray(dtype=ti.u32, ndim=1)):
-        for k in ti.static(range(len(self.scalars))):
-            self._unpack_scalar(buf, self.scalars[k])
-        for g in ti.static(range(len(self.groups))):
-            self._unpack_group(buf, self.groups[g])
-
-    @ti.func
-    def _unpack_group(self, buf: ti.template(), g: ti.template()):
-        for I in ti.grouped(ti.ndrange(*g.shape)):
-            e = self._element(I, g.strides)
-            for k in ti.static(range(len(g.slots))):
-                self._unpack_at(buf, g.slots[k], I, e)
-
-    @ti.func
-    def _unpack_scalar(self, buf: ti.template(), s: ti.template()):
-        s.field[None] = self._value(buf, s.offset, s)
-
-    @ti.func
-    def _unpack_at(self, buf: ti.template(), s: ti.template(), I, e):
-        s.field[I] = self._value(buf, s.offset + e * s.per_element, s)
+        self._each(buf, False)
 
     @ti.func
     def _value(self, buf: ti.template(), w, s: ti.template()):
