@@ -48,6 +48,9 @@ def _lean_taichi_frontend():
         return
 
     def get_pos_info(self, node):
+        got = node.__dict__.get("_ti_pos_info")
+        if got is not None:         # a node of a ti.func's tree kept from an earlier call site (4)
+            return got
         src = self.src
         first = node.lineno - 1
         last = max(node.body[0].lineno - 2, first) if isinstance(
@@ -57,8 +60,11 @@ def _lean_taichi_frontend():
         if len(lines) == 1:
             col = self.indent + node.col_offset
             end = self.indent + node.end_col_offset
-            return msg + lines[0] + "\n" + " " * col + "^" * max(end - col, 1) + "\n"
-        return msg + "\n".join(lines) + "\n"
+            msg += lines[0] + "\n" + " " * col + "^" * max(end - col, 1) + "\n"
+        else:
+            msg += "\n".join(lines) + "\n"
+        node._ti_pos_info = msg     # the same at every call site: one function's file, lines and name
+        return msg
 
     get_pos_info._lean = True
     ctx_cls.get_pos_info = get_pos_info
