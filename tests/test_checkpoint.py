@@ -58,17 +58,23 @@ def reference(tmp_path_factory):
 
 
 @pytest.mark.kernel_profiler
-def test_a_snapshot_keeps_the_frame_it_took_bit_for_bit_in_one_launch():
+def test_a_snapshot_keeps_the_frame_it_took_bit_for_bit_in_one_launch(monkeypatch):
     """take() copies the whole state (particles, binning, grid velocity) in one kernel launch;
     after the run has moved on, arrays() gives the state of the frame it took, bit for bit
-    against Taichi's own per-field copies made at that frame."""
+    against Taichi's own per-field copies made at that frame; so does a state too large for one
+    buffer (here: the limit lowered to 10 words), copied field by field."""
     import re
     import taichi as ti
     from taichi.lang import impl
+    from taichi_apic import hostio
     from taichi_apic.scene.loader import apply_overrides, load_scene
     from taichi_apic.simulation import Simulation
     sim = Simulation(apply_overrides(load_scene(SCENE), grid=32))
     snap = ckpt.Snapshot(sim)
+    with monkeypatch.context() as m:
+        m.setattr(hostio, "_WORDS_MAX", 10)
+        big = ckpt.Snapshot(sim)
+    assert snap.buf is not None and big.buf is None
     sim.advance_frame()
     fields = sim.solver.state_fields()
     want = {k: f.to_numpy() for k, f in fields.items()}
@@ -79,13 +85,15 @@ def test_a_snapshot_keeps_the_frame_it_took_bit_for_bit_in_one_launch():
     ti.sync()
     assert {re.sub(r"_c\d+_\d+_kernel_\d+_.*$", "", r.name)
             for r in impl.get_runtime().prog.get_kernel_profiler_records()} == {"_pack"}
+    big.take()
     sim.advance_frame()
     assert not np.array_equal(fields["x"].to_numpy(), want["x"])      # the state moved on
-    got = snap.arrays()
-    assert set(got) == set(want) and snap.frame == 1
-    for k in want:
-        assert got[k].dtype == want[k].dtype and got[k].shape == want[k].shape, k
-        assert got[k].tobytes() == want[k].tobytes(), k
+    for s in (snap, big):
+        got = s.arrays()
+        assert set(got) == set(want) and s.frame == 1
+        for k in want:
+            assert got[k].dtype == want[k].dtype and got[k].shape == want[k].shape, k
+            assert got[k].tobytes() == want[k].tobytes(), k
 
 
 def test_checkpoints_are_written_and_round_trip(reference):
