@@ -200,10 +200,15 @@ class FieldPack:
             return v
 
     # ------------------------------------------------------------------ host side
+    def buffer(self) -> np.ndarray:
+        """A host buffer of the pack's words (uninitialised): for ``_pack``, ``_unpack``, or a
+        kernel that ends with ``write``."""
+        return np.empty(self.words, np.uint32)
+
     def to_numpy(self) -> Dict[str, np.ndarray]:
         if not self.one_kernel:
             return {s.name: s.field.to_numpy() for s in self.slots}
-        buf = np.empty(self.words, np.uint32)
+        buf = self.buffer()
         self._pack(buf)
         return self.views(buf)
 
@@ -230,13 +235,13 @@ class FieldPack:
                 self.by_name[name].field.from_numpy(np.ascontiguousarray(a, self.by_name[name].np_dtype))
             return
         if len(arrays) == len(self.slots):
-            buf = np.empty(self.words, np.uint32)
+            buf = self.buffer()
         elif self.host_written:
             # the fields left out hold what this pack wrote last (zero before the first write)
             buf = self._written.copy() if self._written is not None else np.zeros(self.words, np.uint32)
         else:
             # a partial set must not overwrite the fields it leaves out: read them first
-            buf = np.empty(self.words, np.uint32)
+            buf = self.buffer()
             self._pack(buf)
         for name, a in arrays.items():
             s = self.by_name[name]
@@ -245,9 +250,6 @@ class FieldPack:
         if self.host_written:
             self._written = buf
 
-    def buffer(self) -> np.ndarray:
-        """A host buffer for a kernel that ends with ``write``."""
-        return np.empty(self.words, np.uint32)
 
     def read(self, buf: np.ndarray = None) -> Dict[str, object]:
         """The fields as Python numbers (a vector or matrix, or a field with a shape, as nested

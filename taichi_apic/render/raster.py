@@ -191,7 +191,8 @@ class Rasterizer:
 
         self.x = ti.Vector.field(dim, F32, shape=self.max_particles)
         self.color = ti.Vector.field(3, F32, shape=self.max_particles)
-        self.rgb = ti.Vector.field(3, F32, shape=(H, W))      # [row, col], row 0 = top
+        # [row, col], row 0 = top: the pixels the kernels loop over; the surface renderer composes into it
+        self.rgb = ti.Vector.field(3, F32, shape=(H, W))
         self.bg = ti.Vector.field(3, F32, shape=())
         init = {"bg": np.asarray(bg, np.float32)}      # the small constant fields' first values
         # outline segments in pixel coordinates: (col0, row0, z0, col1, row1, z1)
@@ -969,7 +970,7 @@ class Rasterizer:
 
     @ti.func
     def _compose(self, radius, img: ti.template()):
-        """Final colour per pixel (into ``rgb`` and ``img``).  2D: alpha = 1 - exp(-sum tau) of the mean colour
+        """Final colour per pixel, into ``img``.  2D: alpha = 1 - exp(-sum tau) of the mean colour
         sum(tau c) / sum(tau) over the background.  3D: the winning sphere, else the floor,
         else the background.  Both: the domain outline on top."""
         for r, c in self.rgb:
@@ -995,7 +996,6 @@ class Rasterizer:
                     elif fz > 0:
                         out, z_here = fcol, fz
             out = self._outline(out, r, c, z_here)
-            self.rgb[r, c] = out
             for k in ti.static(range(3)):
                 img[r, c, k] = out[k]
 
