@@ -38,6 +38,10 @@ def _lean_taichi_frontend():
        annotates an inlined function's tree (``node.ptr``, set on each node as it is built,
        before anything reads it), so one tree serves every call site; the kernels' IR, and
        so their cache keys, are the same with and without this (tests/test_startup.py).
+    5. The declaring stack each field, SNode, ndarray and matrix field records: frames
+       without their source lines (no linecache reads).
+    6. The transformer's per-node dispatch: the builder looked up once per node class, the
+       source position pushed without a guard object.
     """
     try:
         from taichi.lang.ast import ast_transformer_utils as atu
@@ -143,6 +147,78 @@ def _lean_taichi_frontend():
         _get_tree_and_ctx._lean = True
         ki._get_tree_and_ctx = _get_tree_and_ctx
         ki.transform_tree = transform_tree
+    # 5: every field, SNode, ndarray and matrix field Taichi creates records the Python stack
+    # that declared it (for an error message should it never be placed), through
+    # traceback.extract_stack, which reads the source line of every frame: 10 000 such
+    # stacks for the 47 toy scene runs of tests/test_cli.py, a few ms each under pytest's deep
+    # stacks.  The same frames (file, line, function), without the source lines:
+    from taichi.lang import util as tu
+    if callable(getattr(tu, "get_traceback", None)) and not getattr(tu.get_traceback, "_lean", False):
+        users = [m for m in (sys.modules.get("taichi.lang." + n) for n in ("impl", "snode", "_ndarray", "matrix"))
+                 if m is not None and getattr(m, "get_traceback", None) is tu.get_traceback]
+        _declaration_stack._lean = True
+        for m in [tu] + users:
+            m.get_traceback = _declaration_stack
+    # 6: the transformer's per-node dispatch (``Builder.__call__``: 39 000 calls in a warm
+    # ``default`` run, 2.1 million in test_cli's 47 toy runs) looks its builder method up by a
+    # formatted name and pushes the node's source position through a guard object; the same
+    # steps with the lookup kept per node class and the push done in place.  An error is
+    # raised as Taichi raises it, with the same message.
+    builder = getattr(atu, "Builder", None)
+    call = getattr(builder, "__call__", None)
+    from taichi.lang import impl as ti_impl
+    if call is not None and not getattr(call, "_lean", False) \
+            and list(inspect.signature(call).parameters) == ["self", "ctx", "node"] \
+            and all(hasattr(atu, n) for n in ("handle_exception_from_cpp", "TaichiCompilationError", "traceback")) \
+            and isinstance(getattr(ti_impl.get_runtime(), "src_info_stack", None), list):
+        positioned = (ast.stmt, ast.expr)
+        methods = {}
+        get_runtime = ti_impl.get_runtime
+
+        def __call__(self, ctx, node):
+            key = (self.__class__, node.__class__)
+            method = methods.get(key)
+            if method is None:
+                found = inspect.getattr_static(self.__class__, "build_" + node.__class__.__name__, None)
+                if not isinstance(found, staticmethod):
+                    return call(self, ctx, node)        # Taichi's own path (an unknown node raises there)
+                method = methods[key] = found.__func__
+            info = ctx.get_pos_info(node) if isinstance(node, positioned) else ""
+            stack = get_runtime().src_info_stack
+            stack.append(info)
+            try:
+                return method(ctx, node)
+            except Exception as e:
+                if get_runtime().print_full_traceback:
+                    raise e
+                if ctx.raised or not isinstance(node, positioned):
+                    raise e.with_traceback(None)
+                ctx.raised = True
+                e = atu.handle_exception_from_cpp(e)
+                if not isinstance(e, atu.TaichiCompilationError):
+                    msg = ctx.get_pos_info(node) + atu.traceback.format_exc()
+                    raise atu.TaichiCompilationError(msg) from None
+                msg = ctx.get_pos_info(node) + str(e)
+                raise type(e)(msg) from None
+            finally:
+                stack.pop()
+
+        __call__._lean = True
+        builder.__call__ = __call__
+
+
+def _declaration_stack(stacklevel=1):
+    """Taichi's ``get_traceback(stacklevel)`` (the stack above its caller's ``stacklevel``
+    frames, oldest first, as ``traceback.format_list`` writes it) without the source lines."""
+    try:
+        f = sys._getframe(1 + stacklevel)
+    except ValueError:
+        return ""
+    frames = []
+    while f is not None:
+        frames.append(f'  File "{f.f_code.co_filename}", line {f.f_lineno}, in {f.f_code.co_name}\n')
+        f = f.f_back
+    return "".join(reversed(frames))
 
 
 class _MemoTextwrap:

@@ -18,10 +18,13 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-# the CLI with Taichi's own per-call-site parse of every ti.func (the runtime's one parse per
-# function, ``runtime._lean_taichi_frontend`` item 4, stands aside when it finds this mark)
-TAICHIS_OWN_PARSE = ("import sys, taichi.lang.kernel_impl as ki; ki._get_tree_and_ctx._lean = True; "
-                     "from taichi_apic.cli import main; sys.exit(main(sys.argv[1:]))")
+# the CLI with Taichi's own front end where the runtime trims it: a parse of every ti.func at each
+# call site, the declaring stacks and the per-node dispatch (``runtime._lean_taichi_frontend``
+# items 4-6 each stand aside when they find this mark)
+TAICHIS_OWN_FRONT_END = ("import taichi.lang.kernel_impl as ki, taichi.lang.util as tu, "
+                         "taichi.lang.ast.ast_transformer_utils as atu; ki._get_tree_and_ctx._lean = True; "
+                         "tu.get_traceback._lean = True; atu.Builder.__call__._lean = True; ")
+TAICHIS_OWN_PARSE = TAICHIS_OWN_FRONT_END + "import sys; from taichi_apic.cli import main; sys.exit(main(sys.argv[1:]))"
 
 
 def cli(args, cache, debug=True, parse_once=True):
@@ -51,8 +54,9 @@ def test_second_process_compiles_no_kernel(scene, tmp_path):
     assert compiled2 == 0, [ln for ln in log.splitlines() if "compile_and_cache_kernel" in ln][:5]
     assert cached2 >= compiled, (cached2, compiled)
     assert "kernels: loading from Taichi's cache" in log
-    # the kernels' IR (their cache key is its hash) is the same when every ti.func call site
-    # parses its source again, as Taichi itself does: a third process doing so compiles nothing
+    # the kernels' IR (their cache key is its hash) is the same with Taichi's own front end
+    # (every ti.func call site parses its source again, full declaring stacks, Taichi's per-node
+    # dispatch): a third process using it compiles nothing
     rc, log, compiled3, cached3 = cli(run_args(scene, tmp_path / "c"), cache, parse_once=False)
     assert rc == 0, log[-2000:]
     assert compiled3 == 0 and cached3 == cached2, \
@@ -132,3 +136,74 @@ def test_the_kernel_cache_holds_a_gibibyte_unless_the_environment_sets_its_size(
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 0, p.stderr[-2000:]
         assert f"cap {want}" in p.stdout, p.stdout
+
+
+def test_a_field_records_the_frames_that_declared_it_without_their_source():
+    """``runtime._lean_taichi_frontend`` item 5: the declaring stack Taichi keeps with each field
+    (for its message about a field never placed) lists the frames ``traceback`` lists, oldest
+    first, down to the line that declared the field, then Taichi's own; no source line is read."""
+    import traceback
+
+    import taichi as ti
+
+    def declare():
+        here = traceback.extract_stack()
+        f = ti.field(ti.f32, shape=(3,))        # the line after ``here``
+        return f, here
+
+    f, here = declare()
+    tb = f.vars[0].declaration_tb
+    frames = re.findall(r'  File "(.*)", line (\d+), in (\S+)\n', tb)
+    want = [(s.filename, str(s.lineno), s.name) for s in here]
+    want[-1] = (here[-1].filename, str(here[-1].lineno + 1), "declare")
+    assert frames[:len(want)] == want
+    assert frames[len(want):] and all(os.sep + "taichi" + os.sep in fn for fn, _, _ in frames[len(want):])
+    assert tb == "".join(f'  File "{fn}", line {ln}, in {name}\n' for fn, ln, name in frames)   # no source lines
+
+
+BAD_KERNELS = """
+import sys
+from taichi_apic import runtime
+runtime.init()
+import taichi as ti
+x = ti.field(ti.f32, shape=4)
+
+@ti.func
+def helper(a):
+    return a + undefined_name
+
+@ti.kernel
+def unknown_name():
+    for i in x:
+        x[i] = helper(i)
+
+@ti.kernel
+def shapes_differ():
+    for i in x:
+        x[i] = ti.Vector([1, 2]) @ ti.Vector([1, 2, 3])
+
+for k in (unknown_name, shapes_differ):
+    try:
+        k()
+    except Exception as e:
+        print(type(e).__name__, e)
+"""
+
+
+def test_kernel_errors_read_as_taichis_own_front_end_writes_them(tmp_path):
+    """Items 5-6 of ``runtime._lean_taichi_frontend`` change how the front end walks a kernel,
+    not what it says when a kernel is wrong: an unknown name inside an inlined ti.func and a
+    shape mismatch inside Taichi's own matrix functions give the same exception types and
+    messages (file, line, code, carets) as with Taichi's own front end."""
+    script = tmp_path / "bad_kernels.py"
+    script.write_text(BAD_KERNELS)
+    out = []
+    for prefix in ("", TAICHIS_OWN_FRONT_END):
+        p = subprocess.run([sys.executable, "-c", prefix + f"import runpy; runpy.run_path({str(script)!r})"], cwd=ROOT,
+                           capture_output=True, text=True, timeout=120, env=dict(os.environ, PYTHONPATH=ROOT))
+        assert p.returncode == 0, p.stderr[-2000:]
+        out.append(p.stdout)
+    assert out[0] == out[1]
+    assert out[0].count("TaichiNameError") == 1 and out[0].count("TaichiTypeError") == 1, out[0]
+    line = BAD_KERNELS.splitlines().index("    return a + undefined_name") + 1
+    assert f'bad_kernels.py", line {line}, in helper' in out[0] and "^^^^^^^^^^^^^^" in out[0], out[0]
