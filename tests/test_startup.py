@@ -207,3 +207,27 @@ def test_kernel_errors_read_as_taichis_own_front_end_writes_them(tmp_path):
     assert out[0].count("TaichiNameError") == 1 and out[0].count("TaichiTypeError") == 1, out[0]
     line = BAD_KERNELS.splitlines().index("    return a + undefined_name") + 1
     assert f'bad_kernels.py", line {line}, in helper' in out[0] and "^^^^^^^^^^^^^^" in out[0], out[0]
+
+
+def test_setup_leaves_current_bytecode_for_every_module():
+    """``tools/setup_env.sh`` byte-compiles the package: where PYTHONDONTWRITEBYTECODE is set (many
+    containers and CI images), Python never writes bytecode itself, and every run compiled the
+    package's sources again (0.22 s of imports against 0.05 s with bytecode, this machine).  After
+    the set-up, each module has a bytecode file whose header names its source's current mtime and
+    size, which is what Python checks before it uses one."""
+    import glob
+    import importlib.util
+    import struct
+    r = subprocess.run(["bash", os.path.join(ROOT, "tools", "setup_env.sh")], cwd=ROOT, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    sources = glob.glob(os.path.join(ROOT, "taichi_apic", "**", "*.py"), recursive=True)
+    assert len(sources) > 30
+    for src in sources:
+        pyc = importlib.util.cache_from_source(src)
+        assert os.path.exists(pyc), pyc
+        with open(pyc, "rb") as f:
+            magic, flags, mtime, size = struct.unpack("<4sIII", f.read(16))
+        st = os.stat(src)
+        assert magic == importlib.util.MAGIC_NUMBER and flags == 0, src
+        assert (mtime, size) == (int(st.st_mtime) & 0xFFFFFFFF, st.st_size & 0xFFFFFFFF), src
