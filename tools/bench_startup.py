@@ -13,6 +13,14 @@ new, empty Taichi offline-cache folder (``TI_OFFLINE_CACHE_FILE_PATH``):
 simulated frame) being on disk; "process" is the whole run, exit included.
 
     python tools/bench_startup.py [--scenes default,jelly_3d] [--threads N]
+
+``--against DIR`` times warm starts of this checkout and of another one side by side
+instead (an older commit, say: ``git worktree add DIR REV``): each tree fills a cache of its
+own with one run, then ``--rounds`` warm runs of each alternate (which goes first alternates
+too), and the table gives each tree's lowest and median time to frame 1.  The other tree's
+package is imported from DIR (``PYTHONPATH``), with this environment's Python.
+
+    python tools/bench_startup.py --against /tmp/old --scenes default,jelly_3d --rounds 5
 """
 import argparse
 import glob
@@ -27,8 +35,10 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def run_once(scene, cache, out, threads, debug=False):
+def run_once(scene, cache, out, threads, debug=False, root=ROOT):
     env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=cache)
+    if root != ROOT:            # that checkout's package, not the one installed from this one
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
     if debug:
         env["TI_LOG_LEVEL"] = "debug"
     shutil.rmtree(out, ignore_errors=True)
@@ -37,7 +47,7 @@ def run_once(scene, cache, out, threads, debug=False):
     if threads:
         cmd += ["--threads", str(threads)]
     t0 = time.time()
-    p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
+    p = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True)
     total = time.time() - t0
     if p.returncode != 0:
         raise RuntimeError(f"{scene}: exit {p.returncode}\n{p.stderr[-3000:]}")
@@ -49,15 +59,47 @@ def run_once(scene, cache, out, threads, debug=False):
     return dict(to_frame=to_frame, total=total, compiled=compiled, cached=cached)
 
 
+def compare(scenes, other, rounds, threads):
+    """Warm starts of this checkout and ``other``, alternating (see the module docstring)."""
+    import statistics
+    trees = {"this": ROOT, "other": os.path.abspath(other)}
+    print(f"# warm start, side by side: this checkout ({ROOT}) and {trees['other']}; {rounds} warm runs "
+          f"of each, alternating; {os.cpu_count()} CPU threads, load average {os.getloadavg()[0]:.2f} at start")
+    print("| scene | this: lowest / median to frame 1 (s) | other: lowest / median (s) | other / this (medians) |")
+    print("|---|---|---|---|")
+    for scene in scenes:
+        tmp = tempfile.mkdtemp(prefix="ta_startup_")
+        try:
+            times = {t: [] for t in trees}
+            for t, root in trees.items():
+                run_once(scene, os.path.join(tmp, "cache_" + t), os.path.join(tmp, "out"), threads, root=root)
+            for i in range(rounds):
+                for t in (list(trees) if i % 2 == 0 else list(trees)[::-1]):
+                    times[t].append(run_once(scene, os.path.join(tmp, "cache_" + t), os.path.join(tmp, "out"),
+                                             threads, root=trees[t])["to_frame"])
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        med = {t: statistics.median(v) for t, v in times.items()}
+        name = os.path.splitext(os.path.basename(scene))[0]
+        print(f"| {name} | {min(times['this']):.2f} / {med['this']:.2f} | {min(times['other']):.2f} / "
+              f"{med['other']:.2f} | {med['other'] / med['this']:.2f}x |", flush=True)
+    print(f"# load average {os.getloadavg()[0]:.2f} at the end")
+    return 0
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", help="comma-separated scene names (default: every scenes/*.toml)")
     ap.add_argument("--threads", type=int, help="CPU threads for the runs (default: all)")
+    ap.add_argument("--against", metavar="DIR", help="another checkout: warm starts of both, side by side")
+    ap.add_argument("--rounds", type=int, default=5, help="warm runs of each tree with --against (default 5)")
     a = ap.parse_args()
     if a.scenes:
         scenes = [os.path.join("scenes", s if s.endswith(".toml") else s + ".toml") for s in a.scenes.split(",")]
     else:
         scenes = sorted(os.path.relpath(p, ROOT) for p in glob.glob(os.path.join(ROOT, "scenes", "*.toml")))
+    if a.against:
+        return compare(scenes, a.against, a.rounds, a.threads)
     load = os.getloadavg()[0]
     print(f"# start-up benchmark: {os.cpu_count()} CPU threads, load average {load:.2f} at start; "
           f"`taichi-apic run SCENE --frames 1 --video none`, fresh process each, one empty cache per scene")
