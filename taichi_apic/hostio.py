@@ -250,7 +250,6 @@ class FieldPack:
         if self.host_written:
             self._written = buf
 
-
     def read(self, buf: np.ndarray = None) -> Dict[str, object]:
         """The fields as Python numbers (a vector or matrix, or a field with a shape, as nested
         lists): read now, or from the words a kernel ending with ``write`` put in ``buf``."""

@@ -183,9 +183,7 @@ def _lean_taichi_frontend():
                 if not isinstance(found, staticmethod):
                     return call(self, ctx, node)        # Taichi's own path (an unknown node raises there)
                 method = methods[key] = found.__func__
-            info = ""
-            if isinstance(node, positioned):        # a reused tree's node keeps its position (1, 4)
-                info = node.__dict__.get("_ti_pos_info") or ctx.get_pos_info(node)
+            info = ctx.get_pos_info(node) if isinstance(node, positioned) else ""
             stack = get_runtime().src_info_stack
             stack.append(info)
             try:

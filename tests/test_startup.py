@@ -24,14 +24,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TAICHIS_OWN_FRONT_END = ("import taichi.lang.kernel_impl as ki, taichi.lang.util as tu, "
                          "taichi.lang.ast.ast_transformer_utils as atu; ki._get_tree_and_ctx._lean = True; "
                          "tu.get_traceback._lean = True; atu.Builder.__call__._lean = True; ")
-TAICHIS_OWN_PARSE = TAICHIS_OWN_FRONT_END + "import sys; from taichi_apic.cli import main; sys.exit(main(sys.argv[1:]))"
+TAICHIS_OWN_CLI = TAICHIS_OWN_FRONT_END + "import sys; from taichi_apic.cli import main; sys.exit(main(sys.argv[1:]))"
 
 
-def cli(args, cache, debug=True, parse_once=True):
+def cli(args, cache, debug=True, lean_front_end=True):
     env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(cache))
     if debug:
         env["TI_LOG_LEVEL"] = "debug"
-    cmd = [sys.executable, "-m", "taichi_apic"] if parse_once else [sys.executable, "-c", TAICHIS_OWN_PARSE]
+    cmd = [sys.executable, "-m", "taichi_apic"] if lean_front_end else [sys.executable, "-c", TAICHIS_OWN_CLI]
     p = subprocess.run(cmd + args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     log = p.stdout + p.stderr
     return p.returncode, log, len(re.findall(r"compile_and_cache_kernel", log)), len(re.findall(r"from cache \(", log))
@@ -57,7 +57,7 @@ def test_second_process_compiles_no_kernel(scene, tmp_path):
     # the kernels' IR (their cache key is its hash) is the same with Taichi's own front end
     # (every ti.func call site parses its source again, full declaring stacks, Taichi's per-node
     # dispatch): a third process using it compiles nothing
-    rc, log, compiled3, cached3 = cli(run_args(scene, tmp_path / "c"), cache, parse_once=False)
+    rc, log, compiled3, cached3 = cli(run_args(scene, tmp_path / "c"), cache, lean_front_end=False)
     assert rc == 0, log[-2000:]
     assert compiled3 == 0 and cached3 == cached2, \
         (compiled3, cached3, [ln for ln in log.splitlines() if "compile_and_cache_kernel" in ln][:5])
@@ -162,7 +162,6 @@ def test_a_field_records_the_frames_that_declared_it_without_their_source():
 
 
 BAD_KERNELS = """
-import sys
 from taichi_apic import runtime
 runtime.init()
 import taichi as ti

@@ -16,5 +16,5 @@ fi
 # Byte-compile the package, its tests and tools (only what changed since the last time): with
 # PYTHONDONTWRITEBYTECODE set, as in many containers and CI images, Python never writes these
 # itself, and every process (each run, each test subprocess) compiled the package's sources again
-# (about 0.1 s a process).  Python reads them whether or not it may write them.
+# (0.22 s of imports on the run path, against 0.05 s with bytecode).  Python reads them whether or not it may write them.
 .venv/bin/python -m compileall -q taichi_apic tests tools > /dev/null
