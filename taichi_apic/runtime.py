@@ -14,6 +14,7 @@ import linecache
 import os
 import sys
 import textwrap
+import weakref
 
 import taichi as ti
 
@@ -227,8 +228,45 @@ class _MemoTextwrap:
     dedent = staticmethod(functools.lru_cache(maxsize=None)(textwrap.dedent))
 
 
+def _ndarrays_freed_by_their_own_program():
+    """Taichi 1.7 frees a scalar ndarray, when Python collects it, through the program running
+    at that moment (``ScalarNdarray.__del__``), and that program frees the ndarray it holds at
+    the same address, if any.  An ndarray of an earlier program (freed with it at ``ti.reset``)
+    that Python collects after ``ti.init`` thus freed a live ndarray of the new program whose
+    C++ object the allocator had put at the old address: its shape read as garbage and its next
+    launch failed (``RuntimeError: argument not found``, a failed assertion whose message could
+    not even be formatted).  Every process that starts a second program meets this: a Dask
+    worker between tasks, a test worker between tests.  Each ndarray now remembers the program
+    it was made in and is freed by that one only (an earlier program freed it already)."""
+    try:
+        from taichi.lang import _ndarray as nd
+        from taichi.lang import impl
+        cls = nd.ScalarNdarray
+    except (ImportError, AttributeError):
+        return
+    if getattr(cls.__del__, "_own_program", False):
+        return
+    own_init = cls.__init__
+
+    @functools.wraps(own_init)
+    def __init__(self, *args, **kwargs):
+        self._ti_program = weakref.ref(impl.get_runtime())
+        own_init(self, *args, **kwargs)
+
+    def __del__(self):
+        made_in = self.__dict__.get("_ti_program")
+        rt = impl.get_runtime() if impl is not None else None
+        if made_in is not None and made_in() is rt and rt.prog is not None and self.arr is not None:
+            rt.prog.delete_ndarray(self.arr)
+
+    __del__._own_program = True
+    cls.__init__ = __init__
+    cls.__del__ = __del__
+
+
 # applied at import, before any module of this package decorates its kernels
 _lean_taichi_frontend()
+_ndarrays_freed_by_their_own_program()
 
 
 def real(precision: str):

@@ -230,3 +230,37 @@ def test_setup_leaves_current_bytecode_for_every_module():
         st = os.stat(src)
         assert magic == importlib.util.MAGIC_NUMBER and flags == 0, src
         assert (mtime, size) == (int(st.st_mtime) & 0xFFFFFFFF, st.st_size & 0xFFFFFFFF), src
+
+
+NDARRAYS_ACROSS_PROGRAMS = """
+from taichi_apic import runtime
+import taichi as ti
+damaged = 0
+for round_ in range(10):
+    runtime.init()
+    old = [ti.ndarray(ti.i32, (4, 7)) for _ in range(20)]
+    runtime.finalize()                      # a Dask worker between tasks, a test worker between tests
+    runtime.init()
+    new = [ti.ndarray(ti.i32, (4, 7)) for _ in range(20)]
+    del old                                 # collected under the new program
+    filler = [ti.ndarray(ti.f32, (2, 3, 5, 6, 7)) for _ in range(40)]
+    damaged += sum(tuple(a.arr.shape) != (4, 7) for a in new)
+    runtime.finalize()
+print("damaged", damaged)
+"""
+
+
+def test_an_ndarray_of_an_earlier_program_collected_later_frees_no_live_ndarray():
+    """Taichi 1.7 frees a collected ndarray through the program running then, which frees its own
+    ndarray at the same address: a live ndarray's C++ object was freed and reused, its shape read
+    as garbage (the suite's one ``argument not found`` failure).  With the runtime's fix the twenty
+    live ndarrays of each of ten rounds keep their shape; with Taichi's own ``__del__`` (the fix
+    stands aside when it finds its mark) some of them lose it, so this test sees the fault."""
+    own = "import taichi.lang._ndarray as nd; nd.ScalarNdarray.__del__._own_program = True\n"
+    got = []
+    for prefix in ("", own):
+        p = subprocess.run([sys.executable, "-c", prefix + NDARRAYS_ACROSS_PROGRAMS], cwd=ROOT, capture_output=True,
+                           text=True, timeout=300, env=dict(os.environ, TI_OFFLINE_CACHE="0"))
+        assert p.returncode == 0, p.stderr[-2000:]
+        got.append(int(re.search(r"damaged (\d+)", p.stdout).group(1)))
+    assert got[0] == 0 and got[1] > 0, got
