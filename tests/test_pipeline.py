@@ -4,6 +4,7 @@ import os
 import re
 
 import numpy as np
+import pytest
 
 import taichi as ti
 from taichi.lang import impl
@@ -119,6 +120,29 @@ def test_binned_p2g_matches_atomic_p2g():
     kb = np.lexsort((xb[:, 1], xb[:, 0]))
     assert np.max(np.abs(xa[ka] - xb[kb])) < 1e-9
     assert runs["binned"][1].solver.binning.sorts >= 1
+
+
+@pytest.mark.parametrize("name,transfer", [("default.toml", None), ("mixer_3d.toml", None),
+                                           ("snow_cannon_2d.toml", "flip0.95")])
+def test_the_fused_binned_step_equals_its_stage_kernels_bit_for_bit(name, transfer):
+    """The fused MPM step (one launch: binned P2G, the grid update over P2G's box, G2P, the
+    return mapping) and the same stages launched one by one (the host re-sorting where the
+    fused step does) run the same arithmetic in the same order: after two frames every
+    particle field is equal bit for bit, for water, jelly and snow in 2D, a 3D jelly stirred by
+    a moving collider (its stress in a pass of its own), and FLIP with an emitter (a live
+    count).  The grid is large enough for two slab tasks per colour."""
+    sc = apply_overrides(scene(name, grid=40), transfer=transfer)   # two slab tasks per pass
+    out = []
+    for fused in (True, False):
+        sim = Simulation(sc, p2g_mode="binned", fused=fused)
+        assert sim.solver.binned and sim.solver.binning.T == 2
+        for _ in range(2):
+            sim.advance_frame()
+        out.append({k: f.to_numpy() for k, f in sim.solver.state.fields().items()})
+        assert sim.solver.binning.sorts >= 1
+    assert out[0].keys() == out[1].keys()
+    for k in out[0]:
+        assert np.array_equal(out[0][k], out[1][k]), k
 
 
 def test_a_rendered_frame_is_one_kernel_and_a_diagnostics_row_one_more():
