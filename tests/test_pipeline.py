@@ -131,7 +131,7 @@ def test_the_fused_binned_step_equals_its_stage_kernels_bit_for_bit(name, transf
     particle field is equal bit for bit, for water, jelly and snow in 2D, a 3D jelly stirred by
     a moving collider (its stress in a pass of its own), and FLIP with an emitter (a live
     count).  The grid is large enough for two slab tasks per colour."""
-    sc = apply_overrides(scene(name, grid=40), transfer=transfer)   # two slab tasks per pass
+    sc = apply_overrides(scene(name, grid=32), transfer=transfer)   # two slab tasks per colour
     out = []
     for fused in (True, False):
         sim = Simulation(sc, p2g_mode="binned", fused=fused)
