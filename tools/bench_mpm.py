@@ -376,7 +376,8 @@ def main():
           f"medians, M particle-substeps/s")
     if floor:
         print(f"# floor (tools/probe_floor.py): {floor['bandwidth_gbs']:.1f} GB/s STREAM triad, "
-              f"{floor['gflops']:.1f} GFLOP/s f32 FMA; cost model: "
+              f"{floor['gflops']:.1f} GFLOP/s f32 FMA, {floor['handoff_us']:.0f} us hand-off per parallel loop "
+              f"({floor['handoff_idle_us']:.0f} us after 1 ms idle); cost model: "
               + ", ".join(f"{d}D {bytes_per_particle_substep(d):.0f} B and {flops_per_particle_substep(d):.0f} flop"
                           for d in sorted({s[0] for s in sizes})) + " per particle-substep")
     wdev = "cpu, 1 thread" if a.arch == "cpu" else "cuda"
