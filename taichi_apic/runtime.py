@@ -330,6 +330,38 @@ def is_cpu() -> bool:
     return ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
 
 
+def cpu_threads() -> int:
+    """The CPU threads Taichi's thread pool runs (``--threads``, else every core)."""
+    return max(1, int(ti.lang.impl.current_cfg().cpu_max_num_threads))
+
+
+# Taichi's CPU back end runs each parallel loop of a kernel on its thread pool: the launching
+# thread wakes the workers and sleeps until the last one is done, 50-115 us a loop on the 2-vCPU
+# VMs measured (tools/probe_floor.py), and the loop's body becomes a function called once per
+# iteration.  A loop serialised on the launching thread costs neither.  Measured with two threads
+# (``work``: particles x stencil nodes x dimension, the velocity components a substep scatters
+# and gathers): serial ran 2D water at 8192 / 32768 particles (147k / 590k) 2.2x / 1.5x faster,
+# the default scene (257k) 1.4-1.7x, 3D water at 8192 (664k) 1.45x, the 3D jelly block (1.1M)
+# as fast; the pool was faster for the 3D mixer (2.7M, 1.3-1.7x) and for 3D water at 65536
+# (5.3M) on an idle machine.  More threads than two: the pool, as before (not measured here).
+SERIAL_MAX_WORK = 1 << 20
+LOOPS = ("serial", "parallel")
+
+
+def serial_loops(work: int, loops=None) -> bool:
+    """Whether a solver's step runs its loops serialised on the launching thread: ``loops``
+    ('serial' / 'parallel') if given, else on CPU with one thread, or two threads and ``work``
+    (particles x stencil nodes x dimension) at most SERIAL_MAX_WORK.  Never on a GPU."""
+    if loops is not None:
+        if loops not in LOOPS:
+            raise ValueError(f"loops = {loops!r}; allowed: {', '.join(LOOPS)}")
+        return loops == "serial" and is_cpu()
+    if not is_cpu():
+        return False
+    threads = cpu_threads()
+    return threads == 1 or (threads == 2 and work <= SERIAL_MAX_WORK)
+
+
 # -- which configurations have their kernels cached --------------------------------------
 # Taichi does not say before compiling whether a kernel is in its cache, so the CLI keeps
 # its own record (next to Taichi's cache files) of the configurations whose kernels a

@@ -26,6 +26,7 @@ is shortened to ``frame_dt / ceil(frame_dt / dt)``.
 from __future__ import annotations
 
 import importlib
+import inspect
 import math
 import time as _time
 from dataclasses import dataclass, replace
@@ -66,9 +67,10 @@ class RunEnd:
 
 class Simulation:
     def __init__(self, scene, precision=None, p2g_mode=None, seeded=None, fused=True, extra_stages=(),
-                 solver_cls=None):
+                 solver_cls=None, loops=None):
         """``solver_cls``: a class implementing ``solvers/base.py``'s contract (default: the one
-        ``SOLVERS`` names for ``scene.solver``)."""
+        ``SOLVERS`` names for ``scene.solver``).  ``loops``: 'serial' or 'parallel' forces how the
+        MPM step runs its loops (default: ``runtime.serial_loops`` chooses by the scene's size)."""
         self.scene = scene
         self.precision = precision or scene.output.precision
         self.extra_stages = tuple(extra_stages)
@@ -77,6 +79,7 @@ class Simulation:
         self.seeded = seeded if seeded is not None else seed_scene(scene)
         self.p2g_mode = p2g_mode if p2g_mode is not None else default_p2g_mode()
         self.fused = fused
+        self.loops = loops
         self.stage_timing = False
         self.notices = []              # one-line messages of the last frame (capacity full, ...)
         self._build_solver()
@@ -86,7 +89,10 @@ class Simulation:
         return effects.plan(self.scene, extra=self.extra_stages, solver_stages=self.solver_cls.plan_stages)
 
     def _build_solver(self):
-        self.solver = self.solver_cls(self.plan, self.seeded, self.precision, self.p2g_mode)
+        kw = {} if self.loops is None else {"loops": self.loops}
+        if kw and "loops" not in inspect.signature(self.solver_cls).parameters:
+            raise ValueError(f"loops = {self.loops!r}: the {self.scene.solver} solver does not take it (MPM only)")
+        self.solver = self.solver_cls(self.plan, self.seeded, self.precision, self.p2g_mode, **kw)
         self.diag = Diagnostics(self.solver)
         self.use_fused(self.fused)
 
@@ -130,7 +136,7 @@ class Simulation:
         runs ``stages`` (registered like ``extra_stages``)."""
         return Simulation(self.scene, precision=self.precision, p2g_mode=self.p2g_mode, seeded=self.seeded,
                           fused=self.fused, extra_stages=self.extra_stages + tuple(stages),
-                          solver_cls=self.solver_cls)
+                          solver_cls=self.solver_cls, loops=self.loops)
 
     def switch_transfer(self, scheme: str):
         """Rebuild the solver with another transfer scheme, keeping the particles and the clock."""

@@ -9,8 +9,9 @@ import pytest
 import taichi as ti
 from taichi.lang import impl
 
-from taichi_apic import effects
+from taichi_apic import effects, runtime
 from taichi_apic.scene.loader import apply_overrides, load_scene
+from taichi_apic.seeding import seed_scene
 from taichi_apic.simulation import Simulation
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -143,6 +144,57 @@ def test_the_fused_binned_step_equals_its_stage_kernels_bit_for_bit(name, transf
     assert out[0].keys() == out[1].keys()
     for k in out[0]:
         assert np.array_equal(out[0][k], out[1][k]), k
+
+
+def test_serial_and_parallel_step_loops_give_the_same_run():
+    """A small MPM step runs its loops serialised on the launching thread (``runtime.serial_loops``:
+    no thread hand-off); the binned P2G still scatters slab by slab in the same order, and every
+    other loop of the step treats each particle or node on its own.  2D water, jelly and snow:
+    two frames equal bit for bit to the thread pool's.  3D snow: LLVM compiles the serial loop's
+    polar decompositions and return mappings apart from the pool's per-iteration body and rounds
+    them differently, so in f64 every field agrees to round-off (measured 1e-13 of the scale in x,
+    1e-11 in C after two frames of plastic flow; bound 1e-9)."""
+    if runtime.cpu_threads() < 2:
+        pytest.skip("one CPU thread: the thread pool has nothing to split")
+    for name, precision in (("default.toml", "f32"), ("snow_3d.toml", "f64")):
+        sc = scene(name, grid=32)                   # two slab tasks per colour
+        out = []
+        for loops in ("serial", "parallel"):
+            sim = Simulation(sc, precision=precision, p2g_mode="binned", loops=loops)
+            assert sim.solver.loops == loops and sim.solver.binning.T == 2
+            for _ in range(2):
+                sim.advance_frame()
+            out.append({k: f.to_numpy() for k, f in sim.solver.state.fields().items()})
+        for k in out[0]:
+            a, b = out[0][k], out[1][k]
+            if sc.dim == 2:
+                assert np.array_equal(a, b), (name, k)
+            else:
+                assert np.max(np.abs(a - b)) <= 1e-9 * max(np.max(np.abs(b)), 1.0), (name, k)
+
+
+def test_small_steps_run_their_loops_serially_on_two_threads_and_large_ones_on_the_pool(monkeypatch):
+    """``runtime.serial_loops``: one CPU thread always serial; two threads serial up to 2^20
+    particle-node-component visits a substep, the pool above; more threads the pool; a forced
+    choice wins on CPU; never serial on a GPU.  The shipped scenes on two threads: the 2D ones and
+    the 3D snow serial, the 3D jelly, torus and mixer on the pool."""
+    monkeypatch.setattr(runtime, "is_cpu", lambda: True)
+    for threads, work, want in ((1, 10 ** 9, True), (2, 1 << 20, True), (2, (1 << 20) + 1, False), (4, 1000, False)):
+        monkeypatch.setattr(runtime, "cpu_threads", lambda t=threads: t)
+        assert runtime.serial_loops(work) is want, (threads, work)
+    assert runtime.serial_loops(10, "parallel") is False and runtime.serial_loops(10 ** 9, "serial") is True
+    with pytest.raises(ValueError, match="allowed: serial, parallel"):
+        runtime.serial_loops(1, "threads")
+    monkeypatch.setattr(runtime, "cpu_threads", lambda: 2)
+    want = {"default.toml": "serial", "jelly_drop_2d.toml": "serial", "snow_3d.toml": "serial",
+            "jelly_3d.toml": "parallel", "jelly_torus_3d.toml": "parallel", "mixer_3d.toml": "parallel"}
+    for name, loops in want.items():
+        sc = load_scene(os.path.join(ROOT, "scenes", name))
+        n = sum(len(x) for x in [seed_scene(sc).x])
+        dim = sc.dim
+        assert runtime.serial_loops(n * 3 ** dim * dim) is (loops == "serial"), name
+    monkeypatch.setattr(runtime, "is_cpu", lambda: False)
+    assert runtime.serial_loops(10) is False and runtime.serial_loops(10, "serial") is False
 
 
 def test_a_rendered_frame_is_one_kernel_and_a_diagnostics_row_one_more():

@@ -90,6 +90,7 @@ class SlabBinning:
         self.margin = margin
         self.count = count
         self.has_count = count is not None
+        self.serial = bool(getattr(solver, "serial", False))   # the solver's step loops on one thread
         self.T = self.slab_threads(solver, margin)
         self.cpu_threads = cpu_threads()
         self.NS = 2 * self.T
@@ -228,6 +229,7 @@ class SlabBinning:
         """The slabs of one colour (0: even, 1: odd) in parallel, one task per slab, particles
         serially inside it: P2G with plain adds.  ``colour`` may be a kernel argument, so a
         caller that launches the two colours separately compiles the scatter once."""
+        ti.loop_config(serialize=self.serial)
         for it in range(self.T * TASK):
             if it % TASK == 0:
                 sl = 2 * (it // TASK) + colour

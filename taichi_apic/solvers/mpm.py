@@ -35,6 +35,7 @@ Taichi's compare-and-swap float atomics.
 import taichi as ti
 
 from taichi_apic import materials as materials_mod
+from taichi_apic import runtime
 from taichi_apic.boundary import build_colliders, collider_poses
 from taichi_apic.effects import particle_capacity
 from taichi_apic.grid import GridLayout
@@ -52,7 +53,7 @@ class MPMSolver(Solver):
     has_solid_test = True
     fusable = ("p2g", "grid_update", "g2p", "plasticity")
 
-    def __init__(self, plan, seeded, precision="f32", p2g_mode="atomic"):
+    def __init__(self, plan, seeded, precision="f32", p2g_mode="atomic", loops=None):
         self.setup_common(plan, precision)
         dim, real = self.dim, self.real
         self.p2g_mode = p2g_mode
@@ -87,6 +88,10 @@ class MPMSolver(Solver):
         if order < 2:
             raise ValueError("MLS-MPM needs a quadratic or cubic B-spline (transfer.order = 2 or 3)")
         self.stencil = BSpline(order, dim, real)
+        # the step's loops on the launching thread, or on Taichi's thread pool (runtime.serial_loops:
+        # below a substep's worth of stencil work the pool's hand-offs cost more than they save)
+        self.serial = runtime.serial_loops(self.n * self.stencil.support ** dim * dim, loops)
+        self.loops = "serial" if self.serial else "parallel"
         self.layout = GridLayout("collocated", dim, self.cells, self.dx, real,
                                  need_old=plan.scheme in ("flip", "apic_flip"), split=True)
         self.grid = self.layout.groups[0]
@@ -227,10 +232,12 @@ class MPMSolver(Solver):
         for water's cheap stress, the scatter computes it inline and saves the pass."""
         if ti.static(self.binned):
             if ti.static(self.stress_pass):
+                ti.loop_config(serialize=self.serial)
                 for p in range(self.state.live()):
                     self.G[p] = self.stress_affine(p, dt)
             self.binning.scatter(dt)
         else:
+            ti.loop_config(serialize=self.serial)
             for p in range(self.state.live()):
                 self.p2g_particle(p, dt)
 
@@ -286,6 +293,7 @@ class MPMSolver(Solver):
             for d in ti.static(range(self.dim - 1)):
                 lines *= ext[d]
             T = ti.static(self.binning.cpu_threads)
+            ti.loop_config(serialize=self.serial)
             for it in range(T * TASK):
                 if it % TASK == 0:
                     t = it // TASK
@@ -300,6 +308,7 @@ class MPMSolver(Solver):
                             I[self.dim - 1] = u_lo[self.dim - 1] + j
                             self.update_node(I, dt)
         else:
+            ti.loop_config(serialize=self.serial)
             for I in ti.grouped(self.grid.m):
                 self.update_node(I, dt)
 
@@ -372,6 +381,7 @@ class MPMSolver(Solver):
         the ghosts' normal velocities).  Nodes farther from the walls than the fold reach
         are unchanged: the interior conserves momentum as before."""
         g = ti.Vector([self.real(c) for c in ti.static(self.gravity)])
+        ti.loop_config(serialize=self.serial)
         for I in ti.grouped(self.grid.m):
             mi = self.grid.m[I]
             vi = ti.Vector.zero(self.real, self.dim)
@@ -383,6 +393,7 @@ class MPMSolver(Solver):
         for d in ti.static(range(self.dim)):
             self.fold(d, 0, self.wall)
             self.fold(d, self.cells[d] - 2 * self.wall, self.cells[d] - self.wall)
+        ti.loop_config(serialize=self.serial)
         for I in ti.grouped(self.grid.m):
             mi = self.grid.m[I]
             vi = self.grid.v[I]
@@ -399,6 +410,7 @@ class MPMSolver(Solver):
         nodes of the slab lo .. 2 plane - lo (``mirror_update_body``).  Each pair (i, i') is
         one iteration, the plane's own nodes pair with themselves; FLIP's force-free momentum
         is folded too, so dv stays the mirror-symmetric difference."""
+        ti.loop_config(serialize=self.serial)
         for I in ti.grouped(ti.ndrange(*ti.static(self.fold_ranges(d, lo, plane)))):
             J = I
             J[d] = 2 * plane - I[d]
@@ -450,6 +462,7 @@ class MPMSolver(Solver):
         self.vmax2[None] = 0
         lo = self.real(self.x_lo)
         hi = ti.Vector([self.real(c) for c in ti.static(self.x_hi)])
+        ti.loop_config(serialize=self.serial)
         for p in range(self.state.live()):
             v_new, C_new, grad_v, P_new, v_move = self.transfer.g2p(self.x[p], self.v[p])
             # mixed scenes: F only for solids, J only for water
@@ -481,6 +494,7 @@ class MPMSolver(Solver):
         Drucker-Prager; viscoplastic: von Mises + Herschel-Bulkley, which reads dt); tracks the
         largest snow hardening factor h = exp(xi (1 - J_p)), which stiffens the material by h."""
         self.hmax[None] = 1.0
+        ti.loop_config(serialize=self.serial)
         for p in range(self.state.live()):
             for k in ti.static(self.mat_ids):
                 model = self.models[k]
