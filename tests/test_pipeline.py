@@ -125,25 +125,34 @@ def test_binned_p2g_matches_atomic_p2g():
 
 @pytest.mark.parametrize("name,transfer", [("default.toml", None), ("mixer_3d.toml", None),
                                            ("snow_cannon_2d.toml", "flip0.95")])
-def test_the_fused_binned_step_equals_its_stage_kernels_bit_for_bit(name, transfer):
+def test_the_fused_binned_step_equals_its_stage_kernels(name, transfer):
     """The fused MPM step (one launch: binned P2G, the grid update over P2G's box, G2P, the
     return mapping) and the same stages launched one by one (the host re-sorting where the
-    fused step does) run the same arithmetic in the same order: after two frames every
-    particle field is equal bit for bit, for water, jelly and snow in 2D, a 3D jelly stirred by
-    a moving collider (its stress in a pass of its own), and FLIP with an emitter (a live
-    count).  The grid is large enough for two slab tasks per colour."""
-    sc = apply_overrides(scene(name, grid=32), transfer=transfer)   # two slab tasks per colour
-    out = []
-    for fused in (True, False):
-        sim = Simulation(sc, p2g_mode="binned", fused=fused)
-        assert sim.solver.binned and sim.solver.binning.T == 2
-        for _ in range(2):
-            sim.advance_frame()
-        out.append({k: f.to_numpy() for k, f in sim.solver.state.fields().items()})
-        assert sim.solver.binning.sorts >= 1
-    assert out[0].keys() == out[1].keys()
-    for k in out[0]:
-        assert np.array_equal(out[0][k], out[1][k]), k
+    fused step does) run the same arithmetic in the same order, for water, jelly and snow in
+    2D, a 3D jelly stirred by a moving collider (its stress in a pass of its own), and FLIP
+    with an emitter (a live count), two frames on a grid with two slab tasks per colour.  On
+    Taichi's thread pool every particle field is equal bit for bit.  With the loops serialised
+    (``runtime.serial_loops``) the fused kernel's loops become one serial task, which LLVM
+    compiles as a whole and rounds apart from the separate kernels: in f64 the fields agree to
+    round-off (2D; measured 7e-16 in x and 7e-13 in C for the FLIP case; bound 1e-12 of the scale)."""
+    sc = apply_overrides(scene(name, grid=32), transfer=transfer)
+    # (3D serial against the pool: test_serial_and_parallel_step_loops_give_the_same_run)
+    for loops, precision in (("parallel", "f32"),) + ((("serial", "f64"),) if sc.dim == 2 else ()):
+        out = []
+        for fused in (True, False):
+            sim = Simulation(sc, p2g_mode="binned", fused=fused, loops=loops, precision=precision)
+            assert sim.solver.binned and sim.solver.binning.T == min(2, runtime.cpu_threads())
+            for _ in range(2):
+                sim.advance_frame()
+            out.append({k: f.to_numpy() for k, f in sim.solver.state.fields().items()})
+            assert sim.solver.binning.sorts >= 1
+        assert out[0].keys() == out[1].keys()
+        for k in out[0]:
+            a, b = out[0][k], out[1][k]
+            if loops == "parallel":
+                assert np.array_equal(a, b), (loops, k)
+            else:
+                assert np.max(np.abs(a - b)) <= 1e-12 * max(np.max(np.abs(b)), 1.0), (loops, k)
 
 
 def test_serial_and_parallel_step_loops_give_the_same_run():

@@ -8,7 +8,9 @@ mpm3d with n^3/4 particles on 32^3 and 64^3.  The bundled examples run from
 their own source in the installed wheel (only the sizes, the arch and the GUI
 loop are changed).  Our solver gets the very same particles.  Compile time is
 excluded from the rates and reported apart.  Rates are M particle-substeps/s,
-medians of repeated timed runs.
+medians of repeated timed runs.  Our step runs its loops serialised or on Taichi's
+thread pool as ``runtime.serial_loops`` chooses for the case (``--loops`` forces
+one or the other); the "our step" column says which.
 
 Third column: ``tools/mpm_warp.py``, an independent port of the same algorithm
 to NVIDIA Warp (``pip install -e '.[bench]'``), on Warp's "cpu" device (which
@@ -42,7 +44,7 @@ stencil nodes; not what any implementation's extra bookkeeping costs):
   d+2; grid: d+1 per active node.  2D: 205 + 212 + 1 = 418; 3D: 971 + 1019 + 1 = 1991.
 
     python tools/bench_mpm.py [--arch cpu|cuda] [--repeats 5] [--substeps 200] [--sizes 2d:8192,3d:8192]
-                              [--only 2d|3d] [--rounds 1] [--no-warp] [--no-floor]
+                              [--only 2d|3d] [--rounds 1] [--no-warp] [--no-floor] [--loops serial|parallel]
     python tools/bench_mpm.py --validate [--validate-substeps 500,2000] [--tolerance 0.01]
 """
 import argparse
@@ -135,7 +137,7 @@ def worker_bundled(dim, n, n_grid, arch, p2g_mode=None):
     return step, ti.sync, x.to_numpy, dict
 
 
-def worker_ours(dim, n, n_grid, arch, p2g_mode):
+def worker_ours(dim, n, n_grid, arch, p2g_mode, loops=None):
     sys.path.insert(0, ROOT)
     from taichi_apic import runtime
     runtime.init(arch, "f32")
@@ -159,14 +161,15 @@ def worker_ours(dim, n, n_grid, arch, p2g_mode):
     seeded = Seeded(x=x0, v=v0, material=np.zeros(n, np.int32), mass=np.full(n, p_vol * 1.0),
                     volume=np.full(n, p_vol))
     kw = {} if p2g_mode == "default" else {"p2g_mode": p2g_mode}
-    sim = Simulation(scene, seeded=seeded, **kw)
+    sim = Simulation(scene, seeded=seeded, loops=loops, **kw)
 
     def step(k):
         for _ in range(k):
             sim.substep(dt)
 
     def extra():
-        return {"mode": sim.solver.p2g_mode, "sorts": getattr(sim.solver.binning, "sorts", 0)}
+        return {"mode": sim.solver.p2g_mode, "sorts": getattr(sim.solver.binning, "sorts", 0),
+                "loops": sim.solver.loops}
     return step, ti.sync, lambda: sim.particles()["x"], extra
 
 
@@ -186,7 +189,8 @@ WORKERS = {"bundled": worker_bundled, "ours": worker_ours, "warp": worker_warp}
 
 def run_worker(args):
     dim, n, n_grid = args.dim, args.n, args.grid
-    step, sync, positions, extra = WORKERS[args.worker](dim, n, n_grid, args.arch, args.p2g)
+    kw = {"loops": args.loops} if args.worker == "ours" and args.loops else {}
+    step, sync, positions, extra = WORKERS[args.worker](dim, n, n_grid, args.arch, args.p2g, **kw)
     if args.dump:                       # --validate: the particle cloud at each checkpoint
         import numpy as np
         done, clouds = 0, []
@@ -234,7 +238,7 @@ def warp_available():
 def spawn(kind, dim, n, n_grid, a, p2g="default", dump=None, checkpoints=None):
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", kind, "--dim", str(dim), "--n", str(n),
            "--grid", str(n_grid), "--arch", a.arch, "--repeats", str(a.repeats),
-           "--substeps", str(a.substeps), "--p2g", p2g]
+           "--substeps", str(a.substeps), "--p2g", p2g] + (["--loops", a.loops] if a.loops else [])
     if dump:
         cmd += ["--dump", dump, "--checkpoints", checkpoints]
     return tagged_json(cmd, "RESULT ", f"{kind} {dim}D n={n}")
@@ -354,6 +358,8 @@ def main():
     ap.add_argument("--n", type=int)
     ap.add_argument("--grid", type=int)
     ap.add_argument("--p2g", default="default")
+    ap.add_argument("--loops", choices=["serial", "parallel"],
+                    help="our step's loops on the launching thread or on Taichi's pool (default: runtime.serial_loops)")
     ap.add_argument("--dump", help="worker: save positions at --checkpoints here (.npy) instead of timing")
     ap.add_argument("--checkpoints", default="500")
     a = ap.parse_args()
@@ -382,7 +388,7 @@ def main():
                           for d in sorted({s[0] for s in sizes})) + " per particle-substep")
     wdev = "cpu, 1 thread" if a.arch == "cpu" else "cuda"
     print(f"| case | particles / grid | bundled example | warp ({wdev}) | taichi_apic | ours / bundled | "
-          f"ours / warp | our P2G | % of bandwidth floor | % of flop floor | compile bundled / warp / ours (s) |")
+          f"ours / warp | our step | % of bandwidth floor | % of flop floor | compile bundled / warp / ours (s) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for dim, n, g in sizes:
         b_rates, w_rates, o_rates, o, w = [], [], [], None, None
@@ -415,7 +421,7 @@ def main():
         else:
             bw_cell = fl_cell = "—"
         print(f"| {name} {dim}D | {n} / {g}^{dim} | {br:.2f} | {w_cell} | {orr:.2f} | {orr / br:.2f}x | {w_ratio} | "
-              f"{o['mode']} ({o['sorts']} sorts) | {bw_cell} | {fl_cell} | "
+              f"{o['mode']}, {o['loops']} loops ({o['sorts']} sorts) | {bw_cell} | {fl_cell} | "
               f"{b['compile']:.1f} / {w_comp} / {o['compile']:.1f} |", flush=True)
 
 

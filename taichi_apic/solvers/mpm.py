@@ -30,6 +30,11 @@ GPU wants) and ``binned`` (particles kept sorted by cell; the grid is cut into
 slabs along axis 0 and slabs of one colour are scattered in parallel with plain
 adds, since same-colour slabs never share a node).  On CPU ``binned`` avoids
 Taichi's compare-and-swap float atomics.
+
+On CPU a small scene's step runs every loop serialised on the launching thread
+(``runtime.serial_loops``, chosen at set-up from the particle capacity): each
+parallel loop costs a thread-pool hand-off that a short loop does not earn back.
+The binned scatter keeps its slab order, so the result is the same.
 """
 
 import taichi as ti
