@@ -534,10 +534,9 @@ def _cmd_run(args, rec) -> int:
     from taichi_apic.simulation import Simulation
     from taichi_apic.outputs import (DiagnosticsCSV, FrameOutputs, FrameRenderer, Notices, ParticleExporter,
                                      SurfaceOutput)
-    from taichi_apic.solvers.binning import cpu_threads
 
     t_setup = time.perf_counter()
-    threads_now = cpu_threads() if runtime.is_cpu() else 0          # threads in effect
+    threads_now = runtime.cpu_threads() if runtime.is_cpu() else 0          # threads in effect
     key = _compile_key(scene, threads_now)
     if not args.quiet:
         if runtime.kernels_cached(key):

@@ -270,7 +270,7 @@ def test_binned_fluid_runs_are_bit_reproducible():
     which thread adds first (at 256 cells two 2-thread runs ended 3e-5 m apart after 24
     frames, at 64 cells f64 runs differ by 1e-15 after 12 frames); the binned P2G sums
     every face in one fixed order and the pressure solver's dot products are blocked."""
-    from taichi_apic.solvers.binning import cpu_threads
+    from taichi_apic.runtime import cpu_threads
     if cpu_threads() < 2:
         pytest.skip("needs 2 CPU threads (one thread is trivially reproducible)")
     runs = []

@@ -34,6 +34,8 @@ import math
 import numpy as np
 import taichi as ti
 
+from taichi_apic.runtime import cpu_threads
+
 TASK = 512
 BIG = 1 << 30   # an empty box's lower corner
 MARGIN = 2      # rows a particle may drift from the row it was sorted into before a re-sort
@@ -71,8 +73,6 @@ def clone_field(f):
     return ti.field(f.dtype, f.shape)
 
 
-def cpu_threads() -> int:
-    return max(1, int(ti.lang.impl.current_cfg().cpu_max_num_threads))
 
 
 @ti.data_oriented
