@@ -70,7 +70,7 @@ class Simulation:
                  solver_cls=None, loops=None):
         """``solver_cls``: a class implementing ``solvers/base.py``'s contract (default: the one
         ``SOLVERS`` names for ``scene.solver``).  ``loops``: 'serial' or 'parallel' forces how the
-        MPM step runs its loops (default: ``runtime.serial_loops`` chooses by the scene's size)."""
+        step runs its loops (default: ``runtime.serial_loops`` chooses by the scene's size)."""
         self.scene = scene
         self.precision = precision or scene.output.precision
         self.extra_stages = tuple(extra_stages)
@@ -91,7 +91,7 @@ class Simulation:
     def _build_solver(self):
         kw = {} if self.loops is None else {"loops": self.loops}
         if kw and "loops" not in inspect.signature(self.solver_cls).parameters:
-            raise ValueError(f"loops = {self.loops!r}: the {self.scene.solver} solver does not take it (MPM only)")
+            raise ValueError(f"loops = {self.loops!r}: the {self.scene.solver} solver does not take it")
         self.solver = self.solver_cls(self.plan, self.seeded, self.precision, self.p2g_mode, **kw)
         self.diag = Diagnostics(self.solver)
         self.use_fused(self.fused)

@@ -11,7 +11,6 @@ from taichi.lang import impl
 
 from taichi_apic import effects, runtime
 from taichi_apic.scene.loader import apply_overrides, load_scene
-from taichi_apic.seeding import seed_scene
 from taichi_apic.simulation import Simulation
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -156,16 +155,18 @@ def test_the_fused_binned_step_equals_its_stage_kernels(name, transfer):
 
 
 def test_serial_and_parallel_step_loops_give_the_same_run():
-    """A small MPM step runs its loops serialised on the launching thread (``runtime.serial_loops``:
+    """A small step runs its loops serialised on the launching thread (``runtime.serial_loops``:
     no thread hand-off); the binned P2G still scatters slab by slab in the same order, and every
-    other loop of the step treats each particle or node on its own.  2D water, jelly and snow:
-    two frames equal bit for bit to the thread pool's.  3D snow: LLVM compiles the serial loop's
-    polar decompositions and return mappings apart from the pool's per-iteration body and rounds
-    them differently, so in f64 every field agrees to round-off (measured 1e-13 of the scale in x,
+    other loop of the step treats each particle, node, face or cell on its own.  MPM water, jelly
+    and snow in 2D, the fluid's dam break and its fountain (emitter, sink): two frames equal bit
+    for bit to the thread pool's.  3D MPM snow: LLVM compiles the serial loop's polar
+    decompositions and return mappings apart from the pool's per-iteration body and rounds them
+    differently, so in f64 every field agrees to round-off (measured 1e-13 of the scale in x,
     1e-11 in C after two frames of plastic flow; bound 1e-9)."""
     if runtime.cpu_threads() < 2:
         pytest.skip("one CPU thread: the thread pool has nothing to split")
-    for name, precision in (("default.toml", "f32"), ("snow_3d.toml", "f64")):
+    for name, precision in (("default.toml", "f32"), ("snow_3d.toml", "f64"), ("dam_break_2d.toml", "f32"),
+                            ("fountain_2d.toml", "f32")):
         sc = scene(name, grid=32)                   # two slab tasks per colour
         out = []
         for loops in ("serial", "parallel"):
@@ -185,8 +186,9 @@ def test_serial_and_parallel_step_loops_give_the_same_run():
 def test_small_steps_run_their_loops_serially_on_two_threads_and_large_ones_on_the_pool(monkeypatch):
     """``runtime.serial_loops``: one CPU thread always serial; two threads serial up to 2^20
     particle-node-component visits a substep, the pool above; more threads the pool; a forced
-    choice wins on CPU; never serial on a GPU.  The shipped scenes on two threads: the 2D ones and
-    the 3D snow serial, the 3D jelly, torus and mixer on the pool."""
+    choice wins on CPU; never serial on a GPU.  Shipped scenes on two threads: the small 2D ones and
+    the 3D snow serial; the 3D jelly and mixer, the 3D dam break and the fountain (room for what its
+    nozzle emits) on the pool."""
     monkeypatch.setattr(runtime, "is_cpu", lambda: True)
     for threads, work, want in ((1, 10 ** 9, True), (2, 1 << 20, True), (2, (1 << 20) + 1, False), (4, 1000, False)):
         monkeypatch.setattr(runtime, "cpu_threads", lambda t=threads: t)
@@ -196,12 +198,10 @@ def test_small_steps_run_their_loops_serially_on_two_threads_and_large_ones_on_t
         runtime.serial_loops(1, "threads")
     monkeypatch.setattr(runtime, "cpu_threads", lambda: 2)
     want = {"default.toml": "serial", "jelly_drop_2d.toml": "serial", "snow_3d.toml": "serial",
-            "jelly_3d.toml": "parallel", "jelly_torus_3d.toml": "parallel", "mixer_3d.toml": "parallel"}
+            "jelly_3d.toml": "parallel", "mixer_3d.toml": "parallel", "dam_break_2d.toml": "serial",
+            "dam_break_3d.toml": "parallel", "fountain_2d.toml": "parallel"}   # fountain: its emitter's capacity
     for name, loops in want.items():
-        sc = load_scene(os.path.join(ROOT, "scenes", name))
-        n = sum(len(x) for x in [seed_scene(sc).x])
-        dim = sc.dim
-        assert runtime.serial_loops(n * 3 ** dim * dim) is (loops == "serial"), name
+        assert Simulation(load_scene(os.path.join(ROOT, "scenes", name))).solver.loops == loops, name
     monkeypatch.setattr(runtime, "is_cpu", lambda: False)
     assert runtime.serial_loops(10) is False and runtime.serial_loops(10, "serial") is False
 

@@ -131,7 +131,7 @@ class FaceChannel:
 class FluidSolver(Solver):
     kind = "fluid"
 
-    def __init__(self, plan, seeded, precision="f32", p2g_mode="atomic"):
+    def __init__(self, plan, seeded, precision="f32", p2g_mode="atomic", loops=None):
         self.setup_common(plan, precision)
         dim, real = self.dim, self.real
         self.n_init = n0 = len(seeded.x)
@@ -158,6 +158,10 @@ class FluidSolver(Solver):
         self.scheme = plan.scheme
         self.order = order = int(plan.order)
         self.stencil = BSpline(order, dim, real)
+        # the step's loops on the launching thread, or on Taichi's thread pool (runtime.serial_loops;
+        # the pressure solve picks its own way, by the grid's size)
+        self.serial = runtime.serial_loops(self.n * self.stencil.support ** dim * dim, loops)
+        self.loops = "serial" if self.serial else "parallel"
         self.layout = GridLayout("mac", dim, self.cells, self.dx, real,
                                  need_old=self.scheme in ("flip", "apic_flip"))
         self.transfer = Transfer(self.scheme, self.layout, self.stencil, plan.flip_alpha,
@@ -469,6 +473,7 @@ class FluidSolver(Solver):
         too, with the mover's condition; a static solid under a mover keeps its own (a sticky
         wall band stays sticky, its faces at rest)."""
         if ti.static(self.moving):
+            ti.loop_config(serialize=self.serial)
             for I in ti.grouped(self.solid_type):
                 t = self.static_type[I]
                 k = -1
@@ -481,6 +486,7 @@ class FluidSolver(Solver):
                             k = m
                 self.solid_type[I] = t
                 self.solid_id[I] = k
+        ti.loop_config(serialize=self.serial)
         for I in ti.grouped(self.cell_type):
             t = self.static_type[I]
             if ti.static(self.moving):
@@ -496,7 +502,7 @@ class FluidSolver(Solver):
         # box is exact whatever the schedule), then the blocks' boxes combined serially
         n = self.state.live()
         nb = (n + _PBLOCK - 1) // _PBLOCK
-        ti.loop_config(block_dim=1)
+        ti.loop_config(block_dim=1, serialize=self.serial)
         for b in range(nb):
             blo = ti.Vector([NO_BOX] * self.dim)
             bhi = ti.Vector([-NO_BOX] * self.dim)
@@ -527,6 +533,7 @@ class FluidSolver(Solver):
     def clear_grid_body(self):
         """m_f = 0, (m u)_f = 0 (and FLIP's u_old) on every face."""
         for f in ti.static(self.chan):
+            ti.loop_config(serialize=self.serial)
             for I in ti.grouped(f.m):
                 f.m[I] = 0
                 f.v[I] = 0
@@ -543,6 +550,7 @@ class FluidSolver(Solver):
     @ti.func
     def p2g_body(self):
         """Every live particle's P2G in one parallel loop (float atomics)."""
+        ti.loop_config(serialize=self.serial)
         for p in range(self.state.live()):
             self.p2g_particle(p, 0)
 
@@ -561,6 +569,7 @@ class FluidSolver(Solver):
                     lo[d] = 0
                     ext[d] = f.shape[d]
                     count *= ext[d]
+            ti.loop_config(serialize=self.serial)
             for t in range(count):
                 I = self.band_face(lo, ext, t)
                 mi = f.m[I]
@@ -601,10 +610,12 @@ class FluidSolver(Solver):
         (both sides solid) only for no-slip solids (as 0), else it is left out (free slip)."""
         k = dt * self.real(self.nu * self.inv_dx * self.inv_dx)
         for f in ti.static(self.chan):
+            ti.loop_config(serialize=self.serial)
             for I in ti.grouped(f.m):
                 f.tmp[I] = f.v[I]
         for f in ti.static(self.chan):
             a = ti.static(f.a)
+            ti.loop_config(serialize=self.serial)
             for I in ti.grouped(f.m):
                 if f.m[I] > 0 and self.static_at(I - self.unit(a)) == AIR and self.static_at(I) == AIR:
                     s = ti.cast(0.0, self.real)
@@ -642,6 +653,7 @@ class FluidSolver(Solver):
         not scale with 1/dt, so a faster flow (smaller dt) does not feed it."""
         self.div_before[None] = 0
         lo, ext, count = self.cell_band()
+        ti.loop_config(serialize=self.serial)
         for t in range(count):
             I = self.band_face(lo, ext, t)
             r = ti.cast(0.0, self.real)
@@ -664,6 +676,7 @@ class FluidSolver(Solver):
         for f in ti.static(self.chan):
             a = ti.static(f.a)
             lo, ext, count = self.band(f, 0)
+            ti.loop_config(serialize=self.serial)
             for t in range(count):
                 I = self.band_face(lo, ext, t)
                 L = I - self.unit(a)
@@ -684,6 +697,7 @@ class FluidSolver(Solver):
         left of the divergence it was asked to remove (s = 0 without volume correction)."""
         self.div_after[None] = 0
         lo, ext, count = self.cell_band()
+        ti.loop_config(serialize=self.serial)
         for t in range(count):
             I = self.band_face(lo, ext, t)
             if self.cell_type[I] == FLUID:
@@ -829,6 +843,7 @@ class FluidSolver(Solver):
                             for n in range(lo[2], lo[2] + ext[2]):
                                 self.extrapolate_face(f, ti.Vector([i, j, n]), op, k)
             else:
+                ti.loop_config(serialize=self.serial)
                 for t in range(count):
                     self.extrapolate_face(f, self.band_face(lo, ext, t), op, k)
 
@@ -857,6 +872,7 @@ class FluidSolver(Solver):
     def g2p_body(self):
         """u_p, C_p from the transfer (PIC / FLIP blend / APIC / RPIC); vmax2 = max |u_p|^2."""
         self.vmax2[None] = 0
+        ti.loop_config(serialize=self.serial)
         for p in range(self.state.live()):
             v_new, C_new, _grad, P_new, _move = self.transfer.g2p(self.x[p], self.v[p])
             self.v[p] = v_new
@@ -868,6 +884,7 @@ class FluidSolver(Solver):
     @ti.func
     def advect_body(self, dt):
         """x <- x + dt u(x + dt/2 u(x)) (u: grid velocity); out of colliders, into the interior."""
+        ti.loop_config(serialize=self.serial)
         for p in range(self.state.live()):
             x0 = self.x[p]
             u0 = self.v[p]                  # PIC / APIC / RPIC: the gathered grid velocity
