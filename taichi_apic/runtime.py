@@ -343,7 +343,9 @@ def cpu_threads() -> int:
 # and gathers): serial ran 2D water at 8192 / 32768 particles (147k / 590k) 2.2x / 1.5x faster,
 # the default scene (257k) 1.4-1.7x, 3D water at 8192 (664k) 1.45x, the 3D jelly block (1.1M)
 # as fast; the pool was faster for the 3D mixer (2.7M, 1.3-1.7x) and for 3D water at 65536
-# (5.3M) on an idle machine.  More threads than two: the pool, as before (not measured here).
+# (5.3M) on an idle machine.  The MAC fluid's step, the same measure (its pressure solve chooses
+# apart, by the grid): 128^2 and 32^3 dam breaks 1.2-1.7x, 256^2 (377k) as fast.  More threads
+# than two: the pool, as before (not measured here).
 SERIAL_MAX_WORK = 1 << 20
 LOOPS = ("serial", "parallel")
 
