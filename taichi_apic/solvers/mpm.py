@@ -34,7 +34,9 @@ Taichi's compare-and-swap float atomics.
 On CPU a small scene's step runs every loop serialised on the launching thread
 (``runtime.serial_loops``, chosen at set-up from the particle capacity): each
 parallel loop costs a thread-pool hand-off that a short loop does not earn back.
-The binned scatter keeps its slab order, so the result is the same.
+The binned scatter keeps its slab order: results agree to round-off (LLVM compiles
+a serial loop apart from the pool's per-iteration body), bit for bit in the binned
+2D runs tested.
 """
 
 import taichi as ti
