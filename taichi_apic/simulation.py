@@ -26,7 +26,6 @@ is shortened to ``frame_dt / ceil(frame_dt / dt)``.
 from __future__ import annotations
 
 import importlib
-import inspect
 import math
 import time as _time
 from dataclasses import dataclass, replace
@@ -90,7 +89,7 @@ class Simulation:
 
     def _build_solver(self):
         kw = {} if self.loops is None else {"loops": self.loops}
-        if kw and "loops" not in inspect.signature(self.solver_cls).parameters:
+        if kw and not self.solver_cls.has_loop_choice:
             raise ValueError(f"loops = {self.loops!r}: the {self.scene.solver} solver does not take it")
         self.solver = self.solver_cls(self.plan, self.seeded, self.precision, self.p2g_mode, **kw)
         self.diag = Diagnostics(self.solver)

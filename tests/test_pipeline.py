@@ -122,6 +122,23 @@ def test_binned_p2g_matches_atomic_p2g():
     assert runs["binned"][1].solver.binning.sorts >= 1
 
 
+def two_frames(sim):
+    """Every particle field (numpy) after two frames."""
+    for _ in range(2):
+        sim.advance_frame()
+    return {k: f.to_numpy() for k, f in sim.solver.state.fields().items()}
+
+
+def assert_same_fields(a, b, rel=None, what=""):
+    """The same particle fields: equal bit for bit, or (``rel``) within rel of each field's scale."""
+    assert a.keys() == b.keys()
+    for k in a:
+        if rel is None:
+            assert np.array_equal(a[k], b[k]), (what, k)
+        else:
+            assert np.max(np.abs(a[k] - b[k])) <= rel * max(np.max(np.abs(b[k])), 1.0), (what, k)
+
+
 @pytest.mark.parametrize("name,transfer", [("default.toml", None), ("mixer_3d.toml", None),
                                            ("snow_cannon_2d.toml", "flip0.95")])
 def test_the_fused_binned_step_equals_its_stage_kernels(name, transfer):
@@ -141,17 +158,9 @@ def test_the_fused_binned_step_equals_its_stage_kernels(name, transfer):
         for fused in (True, False):
             sim = Simulation(sc, p2g_mode="binned", fused=fused, loops=loops, precision=precision)
             assert sim.solver.binned and sim.solver.binning.T == min(2, runtime.cpu_threads())
-            for _ in range(2):
-                sim.advance_frame()
-            out.append({k: f.to_numpy() for k, f in sim.solver.state.fields().items()})
+            out.append(two_frames(sim))
             assert sim.solver.binning.sorts >= 1
-        assert out[0].keys() == out[1].keys()
-        for k in out[0]:
-            a, b = out[0][k], out[1][k]
-            if loops == "parallel":
-                assert np.array_equal(a, b), (loops, k)
-            else:
-                assert np.max(np.abs(a - b)) <= 1e-12 * max(np.max(np.abs(b)), 1.0), (loops, k)
+        assert_same_fields(*out, rel=None if loops == "parallel" else 1e-12, what=loops)
 
 
 def test_serial_and_parallel_step_loops_give_the_same_run():
@@ -172,15 +181,8 @@ def test_serial_and_parallel_step_loops_give_the_same_run():
         for loops in ("serial", "parallel"):
             sim = Simulation(sc, precision=precision, p2g_mode="binned", loops=loops)
             assert sim.solver.loops == loops and sim.solver.binning.T == 2
-            for _ in range(2):
-                sim.advance_frame()
-            out.append({k: f.to_numpy() for k, f in sim.solver.state.fields().items()})
-        for k in out[0]:
-            a, b = out[0][k], out[1][k]
-            if sc.dim == 2:
-                assert np.array_equal(a, b), (name, k)
-            else:
-                assert np.max(np.abs(a - b)) <= 1e-9 * max(np.max(np.abs(b)), 1.0), (name, k)
+            out.append(two_frames(sim))
+        assert_same_fields(*out, rel=None if sc.dim == 2 else 1e-9, what=name)
 
 
 def test_small_steps_run_their_loops_serially_on_two_threads_and_large_ones_on_the_pool(monkeypatch):

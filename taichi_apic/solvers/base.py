@@ -4,7 +4,7 @@ and checkpoints rely on (nothing outside ``solvers/`` probes a solver for more).
 A solver is built from a ``Plan`` (``effects.plan``, whose stage list the solver's class
 gives: ``plan_stages``) and the seeded particles::
 
-    solver = SomeSolver(plan, seeded, precision, p2g_mode)
+    solver = SomeSolver(plan, seeded, precision, p2g_mode)      # + loops=... if has_loop_choice
 
 and owns
 
@@ -33,7 +33,9 @@ and provides
 
 Optional abilities are flags with defaults here, not attributes to probe:
 ``has_elastic_energy`` (then ``elastic_energy_density(p)`` is a ``ti.func``),
-``has_solid_test`` (then ``is_solid(p)`` is a ``ti.func``), ``material_events()``.
+``has_solid_test`` (then ``is_solid(p)`` is a ``ti.func``), ``material_events()``,
+``has_loop_choice`` (the constructor takes ``loops`` and calls ``choose_loops``; ``serial``
+tells its step's kernels, and the binned P2G, to serialise their loops).
 """
 from __future__ import annotations
 
@@ -46,6 +48,8 @@ class Solver:
     kind = "solver"                 # the scene's ``solver`` value
     has_elastic_energy = False
     has_solid_test = False
+    has_loop_choice = False         # the constructor takes ``loops`` (``choose_loops``)
+    serial = False                  # the step's loops on the launching thread (``choose_loops``)
     fusable: Tuple[str, ...] = ()   # own stages ``fuse`` can merge (a contiguous run of them)
 
     # set by every solver's __init__ (``setup_common``)
@@ -78,6 +82,18 @@ class Solver:
         self.n = state.n
         for k in ("x", "v", "C", "m", "material", "F", "J", "Jp", "grad_v", "P"):
             setattr(self, k, getattr(state, k))
+
+    def choose_loops(self, loops=None):
+        """Whether the step runs its loops on the launching thread or on Taichi's thread pool
+        (``runtime.serial_loops``, by the work of a substep: particles x stencil nodes x
+        dimension; ``loops`` forces it).  Call after ``own_state``, with ``self.stencil`` set."""
+        from taichi_apic.runtime import serial_loops
+        self.serial = serial_loops(self.n * self.stencil.support ** self.dim * self.dim, loops)
+
+    @property
+    def loops(self) -> str:
+        """'serial' or 'parallel': how the step runs its loops."""
+        return "serial" if self.serial else "parallel"
 
     # ---------------------------------------------------------------- the step
     @classmethod

@@ -90,7 +90,7 @@ class SlabBinning:
         self.margin = margin
         self.count = count
         self.has_count = count is not None
-        self.serial = bool(getattr(solver, "serial", False))   # the solver's step loops on one thread
+        self.serial = solver.serial         # the solver's step loops on the launching thread
         self.T = self.slab_threads(solver, margin)
         self.cpu_threads = cpu_threads()
         self.NS = 2 * self.T

@@ -130,6 +130,7 @@ class FaceChannel:
 @ti.data_oriented
 class FluidSolver(Solver):
     kind = "fluid"
+    has_loop_choice = True
 
     def __init__(self, plan, seeded, precision="f32", p2g_mode="atomic", loops=None):
         self.setup_common(plan, precision)
@@ -158,10 +159,7 @@ class FluidSolver(Solver):
         self.scheme = plan.scheme
         self.order = order = int(plan.order)
         self.stencil = BSpline(order, dim, real)
-        # the step's loops on the launching thread, or on Taichi's thread pool (runtime.serial_loops;
-        # the pressure solve picks its own way, by the grid's size)
-        self.serial = runtime.serial_loops(self.n * self.stencil.support ** dim * dim, loops)
-        self.loops = "serial" if self.serial else "parallel"
+        self.choose_loops(loops)        # the pressure solve picks its own way, by the grid's size
         self.layout = GridLayout("mac", dim, self.cells, self.dx, real,
                                  need_old=self.scheme in ("flip", "apic_flip"))
         self.transfer = Transfer(self.scheme, self.layout, self.stencil, plan.flip_alpha,

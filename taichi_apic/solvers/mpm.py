@@ -42,7 +42,6 @@ a serial loop apart from the pool's per-iteration body), bit for bit in the binn
 import taichi as ti
 
 from taichi_apic import materials as materials_mod
-from taichi_apic import runtime
 from taichi_apic.boundary import build_colliders, collider_poses
 from taichi_apic.effects import particle_capacity
 from taichi_apic.grid import GridLayout
@@ -58,6 +57,7 @@ class MPMSolver(Solver):
     kind = "mpm"
     has_elastic_energy = True
     has_solid_test = True
+    has_loop_choice = True
     fusable = ("p2g", "grid_update", "g2p", "plasticity")
 
     def __init__(self, plan, seeded, precision="f32", p2g_mode="atomic", loops=None):
@@ -95,10 +95,8 @@ class MPMSolver(Solver):
         if order < 2:
             raise ValueError("MLS-MPM needs a quadratic or cubic B-spline (transfer.order = 2 or 3)")
         self.stencil = BSpline(order, dim, real)
-        # the step's loops on the launching thread, or on Taichi's thread pool (runtime.serial_loops:
-        # below a substep's worth of stencil work the pool's hand-offs cost more than they save)
-        self.serial = runtime.serial_loops(self.n * self.stencil.support ** dim * dim, loops)
-        self.loops = "serial" if self.serial else "parallel"
+        # a small scene's step: its loops on the launching thread (Solver.choose_loops)
+        self.choose_loops(loops)
         self.layout = GridLayout("collocated", dim, self.cells, self.dx, real,
                                  need_old=plan.scheme in ("flip", "apic_flip"), split=True)
         self.grid = self.layout.groups[0]
