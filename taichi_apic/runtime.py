@@ -12,6 +12,7 @@ import functools
 import inspect
 import linecache
 import os
+import re
 import sys
 import textwrap
 import weakref
@@ -370,6 +371,17 @@ def serial_loops(work: int, loops=None) -> bool:
 # finished process wrote there; a first run says it is compiling, and why it is slow.
 _RECORD = "taichi_apic_compiled.txt"
 _pending = []
+
+
+def cache_log_keys(log: str):
+    """(compiled, loaded): the cache keys of the kernels that a process run with Taichi's debug
+    log (``TI_LOG_LEVEL=debug``) compiled (``compile_and_cache_kernel``) and created from its
+    offline cache (``... from cache (key=...)``), as sets.  Taichi logs the second line again
+    at every later launch of a kernel it loaded (an in-memory hit), so lines are no count of
+    kernels: a warm default scene logs about 650 of them for its 17 kernels."""
+    compiled = set(re.findall(r"compile_and_cache_kernel\S*\] Cache kernel '[^']*' \(key='(\w+)'\)", log))
+    loaded = set(re.findall(r"from cache \(key='(\w+)'\)", log))
+    return compiled, loaded
 
 
 def cache_folder() -> str:

@@ -4,7 +4,9 @@ Taichi writes its offline kernel cache when its program is finalized; the runtim
 finalizes at exit on every path (done, guard stop, interrupt, bad input after
 ``ti.init``).  Each test runs real CLI processes against an empty cache folder of
 its own and reads Taichi's own debug log: ``compile_and_cache_kernel`` is logged
-for every kernel compiled, ``... from cache (`` for every kernel loaded from disk.
+for every kernel compiled, ``... from cache (key=...)`` for every kernel loaded from disk
+(and again at each later launch of it); the tests compare the sets of kernel keys
+(``runtime.cache_log_keys``).
 """
 import os
 import re
@@ -14,6 +16,8 @@ import sys
 import time
 
 import pytest
+
+from taichi_apic import runtime
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -34,7 +38,8 @@ def cli(args, cache, debug=True, lean_front_end=True):
     cmd = [sys.executable, "-m", "taichi_apic"] if lean_front_end else [sys.executable, "-c", TAICHIS_OWN_CLI]
     p = subprocess.run(cmd + args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     log = p.stdout + p.stderr
-    return p.returncode, log, len(re.findall(r"compile_and_cache_kernel", log)), len(re.findall(r"from cache \(", log))
+    compiled, loaded = runtime.cache_log_keys(log)      # kernel keys, as sets
+    return p.returncode, log, compiled, loaded
 
 
 def run_args(scene, out, *extra):
@@ -47,20 +52,20 @@ def test_second_process_compiles_no_kernel(scene, tmp_path):
     cache = tmp_path / "cache"
     rc, log, compiled, cached = cli(run_args(scene, tmp_path / "a"), cache)
     assert rc == 0, log[-2000:]
-    assert compiled > 10 and cached == 0, (compiled, cached)
+    assert len(compiled) > 10 and not cached, (len(compiled), len(cached))
     assert "kernels: compiling" in log
     rc, log, compiled2, cached2 = cli(run_args(scene, tmp_path / "b"), cache)
     assert rc == 0, log[-2000:]
-    assert compiled2 == 0, [ln for ln in log.splitlines() if "compile_and_cache_kernel" in ln][:5]
-    assert cached2 >= compiled, (cached2, compiled)
+    assert not compiled2, [ln for ln in log.splitlines() if "compile_and_cache_kernel" in ln][:5]
+    assert cached2 == compiled, (len(cached2), len(compiled), sorted(cached2 ^ compiled)[:5])   # every kernel from disk
     assert "kernels: loading from Taichi's cache" in log
     # the kernels' IR (their cache key is its hash) is the same with Taichi's own front end
     # (every ti.func call site parses its source again, full declaring stacks, Taichi's per-node
-    # dispatch): a third process using it compiles nothing
+    # dispatch): a third process using it compiles nothing and loads the same kernels
     rc, log, compiled3, cached3 = cli(run_args(scene, tmp_path / "c"), cache, lean_front_end=False)
     assert rc == 0, log[-2000:]
-    assert compiled3 == 0 and cached3 == cached2, \
-        (compiled3, cached3, [ln for ln in log.splitlines() if "compile_and_cache_kernel" in ln][:5])
+    assert not compiled3 and cached3 == cached2, \
+        (len(compiled3), len(cached3), [ln for ln in log.splitlines() if "compile_and_cache_kernel" in ln][:5])
 
 
 def _sigint_as_in_a_terminal():
@@ -120,7 +125,7 @@ def test_interrupted_run_writes_the_cache(tmp_path):
     assert any(files for _, _, files in os.walk(cache)), "the interrupted run wrote no cache"
     rc, log, compiled, cached = cli(run_args("jelly_drop_2d.toml", tmp_path / "b"), cache)
     assert rc == 0, log[-2000:]
-    assert cached > 10 and compiled == 0, (compiled, cached)
+    assert len(cached) > 10 and not compiled, (len(compiled), len(cached))
 
 
 def test_the_kernel_cache_holds_a_gibibyte_unless_the_environment_sets_its_size(tmp_path):

@@ -6,8 +6,9 @@ new, empty Taichi offline-cache folder (``TI_OFFLINE_CACHE_FILE_PATH``):
 1. cold: nothing cached, every kernel is compiled;
 2. warm: the same command again, every kernel should load from the cache;
 3. a third run with Taichi's debug log on, which counts the kernels compiled
-   (``compile_and_cache_kernel``) and loaded (``from cache (``): a warm start
-   compiles none.
+   (``compile_and_cache_kernel``) and loaded from the cache (distinct keys of the
+   ``from cache (key=...)`` lines, which Taichi logs again at every launch of a loaded
+   kernel; ``runtime.cache_log_keys``): a warm start compiles none.
 
 "To frame 1" is the time from starting the process to ``frames/00001.png`` (the first
 simulated frame) being on disk; "process" is the whole run, exit included.
@@ -25,7 +26,6 @@ package is imported from DIR (``PYTHONPATH``), with this environment's Python.
 import argparse
 import glob
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -33,6 +33,8 @@ import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+from taichi_apic.runtime import cache_log_keys  # noqa: E402
 
 
 def run_once(scene, cache, out, threads, debug=False, root=ROOT):
@@ -53,10 +55,8 @@ def run_once(scene, cache, out, threads, debug=False, root=ROOT):
         raise RuntimeError(f"{scene}: exit {p.returncode}\n{p.stderr[-3000:]}")
     frame1 = os.path.join(out, "frames", "00001.png")
     to_frame = os.stat(frame1).st_mtime - t0
-    log = p.stdout + p.stderr
-    compiled = len(re.findall(r"compile_and_cache_kernel", log))
-    cached = len(re.findall(r"from cache \(", log))
-    return dict(to_frame=to_frame, total=total, compiled=compiled, cached=cached)
+    compiled, cached = cache_log_keys(p.stdout + p.stderr)
+    return dict(to_frame=to_frame, total=total, compiled=len(compiled), cached=len(cached))
 
 
 def compare(scenes, other, rounds, threads):
