@@ -43,6 +43,8 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+from taichi_apic import geometry_cache
+
 PAIR_CHUNK = 1 << 15            # point x element pairs evaluated at once (cache-sized: ~30 ns a pair)
 SDF_BAND = 4                    # cells: the collider SDF is exact within this distance of the surface
 MESH_SUFFIXES = ".obj, .stl, .ply, .off, .vtk, .vtu (anything meshio reads)"
@@ -297,7 +299,12 @@ class Shape:
             out = np.zeros(len(P), bool)
             out[ok] = self.mask[row[ok], col[ok]]
             return out
-        return np.abs(self.winding(P, block)) > 0.5
+
+        def compute():
+            inside = np.abs(self.winding(P, block)) > 0.5
+            return np.packbits(inside), np.int64(len(P))
+        bits, n = geometry_cache.memo("inside", (self.kind, self.V, self.E, P, block), len(P) * len(self.E), compute)
+        return np.unpackbits(bits, count=int(n)).astype(bool)
 
     def winding(self, P: np.ndarray, block: Optional[float] = None) -> np.ndarray:
         """The (generalized) winding number at each point; with ``block``, points in blocks that
@@ -521,10 +528,21 @@ def signed_distance_nodes(shape: Shape, cells, dx: float, band: int = SDF_BAND):
     ``band`` must exceed sqrt(dim) (the sign of the nodes beyond it is shared by blocks)."""
     dim = shape.dim
     nodes = tuple(int(c) + 1 for c in cells)
-    h = band * dx
-    dist = np.full(int(np.prod(nodes)), h)
     if shape.kind == "image":
         raise GeometryError("an image is not a collider shape", "type = \"polygon\" in 2D")
+    # kept on disk (geometry_cache): the same shape on the same grid reads its phi back
+    (phi,) = geometry_cache.memo("sdf", (shape.kind, shape.V, shape.E, nodes, float(dx), int(band)),
+                                 int(np.prod(nodes)) * len(shape.E),
+                                 lambda: (_signed_distance(shape, nodes, dx, band),))
+    grad = np.stack(np.gradient(phi, dx), axis=-1) if dim > 1 else None
+    return phi, grad
+
+
+def _signed_distance(shape: Shape, nodes, dx: float, band: int) -> np.ndarray:
+    """``signed_distance_nodes``'s phi on the ``nodes`` (cells + 1 per axis)."""
+    dim = shape.dim
+    h = band * dx
+    dist = np.full(int(np.prod(nodes)), h)
     elo, ehi = shape._element_boxes()
     i0 = np.clip(np.ceil((elo - h) / dx).astype(np.int64), 0, np.array(nodes) - 1)
     i1 = np.clip(np.floor((ehi + h) / dx).astype(np.int64), 0, np.array(nodes) - 1)
@@ -554,6 +572,4 @@ def signed_distance_nodes(shape: Shape, cells, dx: float, band: int = SDF_BAND):
     if (~near).any():
         blocks, inv = np.unique(idx[~near] // 3, axis=0, return_inverse=True)
         w[~near] = fn(shape.V, shape.E, (blocks * 3 + 1) * dx)[inv.reshape(-1)]
-    phi = np.where(np.abs(w) > 0.5, -dist, dist).reshape(nodes)
-    grad = np.stack(np.gradient(phi, dx), axis=-1) if dim > 1 else None
-    return phi, grad
+    return np.where(np.abs(w) > 0.5, -dist, dist).reshape(nodes)

@@ -19,6 +19,8 @@ import weakref
 
 import taichi as ti
 
+from taichi_apic import geometry_cache
+
 CACHE_LIMIT_BYTES = 1 << 30      # Taichi's offline kernel cache (its default: 100 MB)
 _ARCHS = {"cpu": "cpu", "gpu": "gpu", "cuda": "cuda", "vulkan": "vulkan", "metal": "metal"}
 _state = {"arch": None}
@@ -306,6 +308,10 @@ def init(arch: str = "cpu", precision: str = "f32", threads: int | None = None,
         kw["cpu_max_num_threads"] = int(threads)
     ti.init(**kw)
     _state["arch"] = arch
+    # mesh and polygon set-up (winding numbers, collider SDFs) kept next to the kernels
+    cfg = ti.lang.impl.current_cfg()
+    geometry_cache.configure(os.path.join(cfg.offline_cache_file_path, geometry_cache.SUBFOLDER)
+                             if cfg.offline_cache else None)
     # Taichi writes its offline kernel cache only when its program is finalized, which a
     # process holding live fields never reaches by itself: finalize at exit, every exit path
     atexit.register(finalize)

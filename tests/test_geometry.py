@@ -424,3 +424,112 @@ def test_polygon_collider_in_the_fluid_solver_matches_the_box_collider():
         assert not inside.any(), x[inside][:5]
         out.append(x.mean(axis=0))
     assert np.abs(out[0] - out[1]).max() < 1.0 / 32, out
+
+
+# ---------------------------------------------------------------------------
+# Set-up kept on disk (taichi_apic/geometry_cache.py)
+# ---------------------------------------------------------------------------
+def _placed_torus(shift=0.0):
+    """The torus body of scenes/jelly_torus_3d.toml (2304 triangles), placed as there."""
+    return G.mesh_shape(os.path.join(ASSETS, "torus.obj"), [0.15] * 3, [55.0, 0.0, 30.0], [0.44 + shift, 0.6, 0.5])
+
+
+def _refuse_winding(monkeypatch):
+    """Make every winding-number sum fail: a result that is read back never calls one."""
+    def refuse(*a):
+        raise AssertionError("winding number computed")
+    monkeypatch.setattr(G, "winding_number_3d", refuse)
+    monkeypatch.setattr(G, "winding_number_2d", refuse)
+
+
+def test_a_mesh_bodys_inside_test_and_a_colliders_sdf_are_read_back_bit_for_bit(tmp_path, monkeypatch):
+    """The winding-number results a mesh body and a mesh collider are set up from go to disk and
+    come back, bit for bit, for the same inputs, with no winding number computed; any changed
+    input (the placement, the points, the block, the grid) computes afresh; a corrupt entry is
+    computed again and replaced; a folder that cannot be written costs only the time; a small
+    shape is not kept."""
+    from taichi_apic import geometry_cache
+    folder = tmp_path / "geometry"
+    monkeypatch.setattr(geometry_cache, "_folder", str(folder))
+    torus = _placed_torus()
+    lo, hi = torus.bounds
+    P = lo + np.random.default_rng(3).random((4000, 3)) * (hi - lo)       # 9.2e6 pairs: kept
+    dx = 1.0 / 64
+    inside = torus.inside(P, block=dx)
+    phi, grad = G.signed_distance_nodes(torus, (32, 32, 32), 1.0 / 32)
+    assert np.array_equal(inside, np.abs(G.winding_number_3d(torus.V, torus.E, P)) > 0.5)
+    entries = sorted(p.name.split("-")[0] for p in folder.iterdir())
+    assert entries == ["inside", "sdf"], entries
+    with monkeypatch.context() as m:
+        _refuse_winding(m)
+        assert np.array_equal(_placed_torus().inside(P, block=dx), inside)
+        phi2, grad2 = G.signed_distance_nodes(_placed_torus(), (32, 32, 32), 1.0 / 32)
+        assert np.array_equal(phi2, phi) and np.array_equal(grad2, grad)
+        for call in (lambda: _placed_torus(1e-9).inside(P, block=dx),               # moved
+                     lambda: torus.inside(P[::-1], block=dx),                      # other points
+                     lambda: torus.inside(P, block=dx / 2),                        # other blocks
+                     lambda: G.signed_distance_nodes(torus, (32, 32, 31), 1.0 / 32),   # other grid
+                     lambda: G.signed_distance_nodes(torus, (32, 32, 32), 1.0 / 32, band=5)):
+            with pytest.raises(AssertionError, match="winding number computed"):
+                call()
+    sdf = next(p for p in folder.iterdir() if p.name.startswith("sdf"))
+    sdf.write_bytes(b"not an npz")
+    phi3, _ = G.signed_distance_nodes(torus, (32, 32, 32), 1.0 / 32)
+    assert np.array_equal(phi3, phi)
+    with np.load(sdf) as z:
+        assert np.array_equal(z["a0"], phi)                   # replaced by the recomputed entry
+    blocked = tmp_path / "a_file"
+    blocked.write_text("")
+    monkeypatch.setattr(geometry_cache, "_folder", str(blocked / "geometry"))
+    assert np.array_equal(torus.inside(P, block=dx), inside)
+    monkeypatch.setattr(geometry_cache, "_folder", str(tmp_path / "small"))
+    square = G.polygon_shape([[0, 0], [1, 0], [1, 1], [0, 1]])
+    assert square.inside(np.array([[0.5, 0.5], [2.0, 0.5]])).tolist() == [True, False]
+    assert not (tmp_path / "small").exists()
+
+
+def test_the_geometry_folder_keeps_the_recently_used_entries_under_its_limit(tmp_path, monkeypatch):
+    """Past ``LIMIT_BYTES`` the entries used longest ago are deleted until 3/4 of it is left; a
+    read refreshes an entry, so it outlives older unread ones."""
+    import time
+    from taichi_apic import geometry_cache as gc
+    monkeypatch.setattr(gc, "_folder", str(tmp_path))
+    monkeypatch.setattr(gc, "LIMIT_BYTES", 550_000)            # room for 5 entries, not 6
+    block = np.zeros(100_000 // 8)                                    # about 100 kB an entry
+    t0 = time.time() - 1000
+
+    def put(i):
+        out = gc.memo("test", (i,), gc.MIN_PAIRS, lambda: (block + i,))
+        path = tmp_path / (gc.key("test", i) + ".npz")
+        return out, path
+    paths = []
+    for i in range(5):
+        _, p = put(i)
+        os.utime(p, (t0 + i, t0 + i))
+        paths.append(p)
+    assert all(p.exists() for p in paths)                             # 5 entries: at the limit
+    got = gc.memo("test", (0,), gc.MIN_PAIRS, lambda: pytest.fail("entry 0 was not kept"))
+    assert np.array_equal(got[0], block)                              # read: entry 0 is now the newest
+    put(5)                                                # 6 entries: trimmed to 3/4, the 2 oldest go
+    left = {p.name for p in tmp_path.iterdir()}
+    assert paths[0].name in left and paths[4].name in left
+    assert paths[1].name not in left and paths[2].name not in left
+    assert sum(p.stat().st_size for p in tmp_path.iterdir()) <= 0.75 * gc.LIMIT_BYTES
+
+
+def test_a_mesh_scene_built_again_computes_no_winding_number(monkeypatch):
+    """Through the solver, as a run sets it up (runtime.init points the geometry cache at the
+    Taichi cache folder): a second build of the torus-in-a-bowl scene seeds the same particles
+    and bakes the same collider field without one winding number."""
+    from taichi_apic import geometry_cache, runtime
+    from taichi_apic.simulation import Simulation
+    cfg = __import__("taichi").lang.impl.current_cfg()
+    assert geometry_cache.folder() == os.path.join(cfg.offline_cache_file_path, geometry_cache.SUBFOLDER)
+    sc = apply_overrides(load_scene(os.path.join(ROOT, "scenes", "jelly_torus_3d.toml")), grid=24)
+    first = Simulation(sc)
+    x, phi = first.particles()["x"], first.solver.colliders[0].phi.to_numpy()
+    _refuse_winding(monkeypatch)
+    second = Simulation(sc)
+    assert np.array_equal(second.particles()["x"], x)
+    assert np.array_equal(second.solver.colliders[0].phi.to_numpy(), phi)
+    assert runtime.is_cpu()
