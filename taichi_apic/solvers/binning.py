@@ -225,6 +225,22 @@ class SlabBinning:
         self.flag[None] = 1
 
     @ti.func
+    def scatter_slab(self, sl, dt):
+        """One slab's particles, serially: P2G with plain adds (and, with ``box``, the range
+        of their first stencil nodes)."""
+        lo = ti.Vector([BIG] * self.dim)
+        hi = ti.Vector([-1] * self.dim)
+        for p in range(self.slab_p[sl], self.slab_p[sl + 1]):
+            if ti.static(self.track_box):
+                base, _ = self.s.stencil.base_fx(self.s.x[p] * self.s.real(self.s.inv_dx))
+                lo = ti.min(lo, base)
+                hi = ti.max(hi, base)
+            self.s.p2g_particle(p, dt)
+        if ti.static(self.track_box):
+            self.box_lo[sl] = lo
+            self.box_hi[sl] = hi
+
+    @ti.func
     def scatter_colour(self, colour, dt):
         """The slabs of one colour (0: even, 1: odd) in parallel, one task per slab, particles
         serially inside it: P2G with plain adds.  ``colour`` may be a kernel argument, so a
@@ -232,18 +248,7 @@ class SlabBinning:
         ti.loop_config(serialize=self.serial)
         for it in range(self.T * TASK):
             if it % TASK == 0:
-                sl = 2 * (it // TASK) + colour
-                lo = ti.Vector([BIG] * self.dim)
-                hi = ti.Vector([-1] * self.dim)
-                for p in range(self.slab_p[sl], self.slab_p[sl + 1]):
-                    if ti.static(self.track_box):
-                        base, _ = self.s.stencil.base_fx(self.s.x[p] * self.s.real(self.s.inv_dx))
-                        lo = ti.min(lo, base)
-                        hi = ti.max(hi, base)
-                    self.s.p2g_particle(p, dt)
-                if ti.static(self.track_box):
-                    self.box_lo[sl] = lo
-                    self.box_hi[sl] = hi
+                self.scatter_slab(2 * (it // TASK) + colour, dt)
 
     @ti.func
     def scatter_box(self):
@@ -258,9 +263,17 @@ class SlabBinning:
 
     @ti.func
     def scatter(self, dt):
-        """Even slabs in parallel, then odd slabs: P2G with plain adds."""
-        for colour in ti.static(range(2)):
-            self.scatter_colour(colour, dt)
+        """Even slabs in parallel, then odd slabs: P2G with plain adds.  With serial loops
+        (``runtime.serial_loops``) one loop visits the slabs in that same order (even ones,
+        then odd ones), so the scatter is inlined once instead of once per colour: the same
+        sums in the same order, for half the code to compile."""
+        if ti.static(self.serial):
+            ti.loop_config(serialize=True)
+            for q in range(2 * self.T):
+                self.scatter_slab(2 * (q % self.T) + q // self.T, dt)
+        else:
+            for colour in ti.static(range(2)):
+                self.scatter_colour(colour, dt)
 
     @ti.func
     def check_drift(self, p, x):

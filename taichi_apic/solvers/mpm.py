@@ -130,7 +130,7 @@ class MPMSolver(Solver):
             if SlabBinning.fits(self):
                 self.binning = SlabBinning(self, count=self.state.n_active, box=True)
                 self.binned = True
-                if dim == 3 and self.uses_F:
+                if dim == 3 and self.uses_F and not self.serial:    # serial: one scatter, stress inline
                     self.stress_pass = True
                     self.G = ti.Matrix.field(dim, dim, real, self.n)
             else:
@@ -231,10 +231,11 @@ class MPMSolver(Solver):
     def p2g_body(self, dt):
         """Scatter momentum, mass and MLS stress of every particle.
 
-        Binned 3D solids: the stress is one pass of its own into ``G``, so that the scatter,
-        which the two slab colours each inline, carries no copy of the material's stress (a
-        3D polar decomposition: compiling it twice was most of a cold 3D start).  In 2D, and
-        for water's cheap stress, the scatter computes it inline and saves the pass."""
+        Binned 3D solids on the thread pool: the stress is one pass of its own into ``G``, so
+        that the scatter, which the two slab colours each inline, carries no copy of the
+        material's stress (a 3D polar decomposition: compiling it twice was most of a cold 3D
+        start).  In 2D, for water's cheap stress, and with serial loops (where the scatter is
+        inlined once: ``SlabBinning.scatter``), the scatter computes it inline and saves the pass."""
         if ti.static(self.binned):
             if ti.static(self.stress_pass):
                 ti.loop_config(serialize=self.serial)
