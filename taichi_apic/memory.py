@@ -11,7 +11,9 @@ What is counted (bytes; ``r`` = 4 for f32, 8 for f64; ``d`` = dim; N = particles
   material: 4; F: ``d^2 r`` for the solids; J: ``r`` for water; J_p: ``r`` for the plastic models; a
   second velocity gradient ``d^2 r`` for RPIC with viscous water), the checkpoint snapshot's
   copy of it, the binned P2G's sort buffers (one more copy, key / rank / row: 12) and the 3D
-  stress pass (``d^2 r``), the renderer's position and colour buffers (``4 d + 12``);
+  stress pass (``d^2 r``; counted also for a small scene whose serial loops leave it out, which
+  the estimate, made before Taichi starts, cannot tell), the renderer's position and colour
+  buffers (``4 d + 12``);
 * the grid: MPM nodes ``prod(cells + 1)``, per node v, m, P2G's momentum (``(2 d + 1) r``; FLIP
   two more vectors), the snapshot's v, the sort's per-node counters (8); MAC faces per
   channel (v, m, extrapolation layer; FLIP's old velocity, viscosity's scratch, the snapshot's
