@@ -300,11 +300,9 @@ class Shape:
             out[ok] = self.mask[row[ok], col[ok]]
             return out
 
-        def compute():
-            inside = np.abs(self.winding(P, block)) > 0.5
-            return np.packbits(inside), np.int64(len(P))
-        bits, n = geometry_cache.memo("inside", (self.kind, self.V, self.E, P, block), len(P) * len(self.E), compute)
-        return np.unpackbits(bits, count=int(n)).astype(bool)
+        (bits,) = geometry_cache.memo("inside", (self.kind, self.V, self.E, P, block), len(P) * len(self.E),
+                                      lambda: (np.packbits(np.abs(self.winding(P, block)) > 0.5),))
+        return np.unpackbits(bits, count=len(P)).astype(bool)
 
     def winding(self, P: np.ndarray, block: Optional[float] = None) -> np.ndarray:
         """The (generalized) winding number at each point; with ``block``, points in blocks that

@@ -309,9 +309,8 @@ def init(arch: str = "cpu", precision: str = "f32", threads: int | None = None,
     ti.init(**kw)
     _state["arch"] = arch
     # mesh and polygon set-up (winding numbers, collider SDFs) kept next to the kernels
-    cfg = ti.lang.impl.current_cfg()
-    geometry_cache.configure(os.path.join(cfg.offline_cache_file_path, geometry_cache.SUBFOLDER)
-                             if cfg.offline_cache else None)
+    geometry_cache.configure(os.path.join(cache_folder(), geometry_cache.SUBFOLDER)
+                             if ti.lang.impl.current_cfg().offline_cache else None)
     # Taichi writes its offline kernel cache only when its program is finalized, which a
     # process holding live fields never reaches by itself: finalize at exit, every exit path
     atexit.register(finalize)

@@ -523,8 +523,7 @@ def test_a_mesh_scene_built_again_computes_no_winding_number(monkeypatch):
     and bakes the same collider field without one winding number."""
     from taichi_apic import geometry_cache, runtime
     from taichi_apic.simulation import Simulation
-    cfg = __import__("taichi").lang.impl.current_cfg()
-    assert geometry_cache.folder() == os.path.join(cfg.offline_cache_file_path, geometry_cache.SUBFOLDER)
+    assert geometry_cache.folder() == os.path.join(runtime.cache_folder(), geometry_cache.SUBFOLDER)
     sc = apply_overrides(load_scene(os.path.join(ROOT, "scenes", "jelly_torus_3d.toml")), grid=24)
     first = Simulation(sc)
     x, phi = first.particles()["x"], first.solver.colliders[0].phi.to_numpy()
@@ -532,4 +531,3 @@ def test_a_mesh_scene_built_again_computes_no_winding_number(monkeypatch):
     second = Simulation(sc)
     assert np.array_equal(second.particles()["x"], x)
     assert np.array_equal(second.solver.colliders[0].phi.to_numpy(), phi)
-    assert runtime.is_cpu()

@@ -90,7 +90,6 @@ class SlabBinning:
         self.margin = margin
         self.count = count
         self.has_count = count is not None
-        self.serial = solver.serial         # the solver's step loops on the launching thread
         self.T = self.slab_threads(solver, margin)
         self.cpu_threads = cpu_threads()
         self.NS = 2 * self.T
@@ -245,7 +244,7 @@ class SlabBinning:
         """The slabs of one colour (0: even, 1: odd) in parallel, one task per slab, particles
         serially inside it: P2G with plain adds.  ``colour`` may be a kernel argument, so a
         caller that launches the two colours separately compiles the scatter once."""
-        ti.loop_config(serialize=self.serial)
+        ti.loop_config(serialize=self.s.serial)
         for it in range(self.T * TASK):
             if it % TASK == 0:
                 self.scatter_slab(2 * (it // TASK) + colour, dt)
@@ -267,7 +266,7 @@ class SlabBinning:
         (``runtime.serial_loops``) one loop visits the slabs in that same order (even ones,
         then odd ones), so the scatter is inlined once instead of once per colour: the same
         sums in the same order, for half the code to compile."""
-        if ti.static(self.serial):
+        if ti.static(self.s.serial):
             ti.loop_config(serialize=True)
             for q in range(2 * self.T):
                 self.scatter_slab(2 * (q % self.T) + q // self.T, dt)
