@@ -21,6 +21,7 @@ import numpy as np
 import taichi as ti
 
 from taichi_apic import materials as materials_mod
+from taichi_apic.constants import Constants
 
 KERNEL_ATTRIBUTES = ("J", "det_F", "J_p", "pressure", "von_mises")
 
@@ -34,10 +35,14 @@ class StressProbe:
         self.dim = state.dim
         self.real = state.real
         self.mat_ids = list(plan.used)
-        self.models = {k: materials_mod.build(plan.materials[k], self.dim, self.real) for k in self.mat_ids}
+        # the materials' numbers read at run time, as the solver's (``constants.py``)
+        self.consts = Constants(self.real)
+        self.models = {k: materials_mod.build(plan.materials[k], self.dim, self.real, self.consts)
+                       for k in self.mat_ids}
         self.vol = ti.field(self.real, state.n)          # J: volume ratio
         self.pressure = ti.field(self.real, state.n)
         self.von_mises = ti.field(self.real, state.n)
+        self.consts.place()
 
     @ti.kernel
     def compute(self):

@@ -103,7 +103,7 @@ class Diagnostics:
     @ti.func
     def add_particle(self, p):
         s = self.s
-        g = ti.Vector([ti.f64(c) for c in ti.static(s.gravity)])
+        g = s.gravity_vector(ti.f64)
         m = ti.cast(s.m[p], ti.f64)
         x = s.x[p].cast(ti.f64)
         v = s.v[p].cast(ti.f64)

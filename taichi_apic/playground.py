@@ -26,9 +26,8 @@ Keys:
 
 A slider names its scene key; moving it changes the live scene: ``time.*`` retimes the run,
 gravity, materials and the FLIP fraction rebuild the solver from the new plan keeping the
-particles (``Simulation.rebuild``, as the transfer switch does), so each constant stays a
-compile-time constant and the step stays as fast as a batch run's (a rebuild compiles: about
-3 s for a 2D scene on 2 cores).  Live, a slider applies when the mouse button is released;
+particles (``Simulation.rebuild``, as the transfer switch does), so the step stays as fast as
+a batch run's (a rebuild compiles the new solver's kernels: about 3 s for a 2D scene on 2 cores).  Live, a slider applies when the mouse button is released;
 ``pull.*`` apply at once.
 
 Headless replay (``--gui --headless --events FILE``): the same window with

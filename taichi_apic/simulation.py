@@ -144,8 +144,10 @@ class Simulation:
     def rebuild(self, scene):
         """Take ``scene`` (the same domain, bodies and seeding; other physics constants: gravity,
         materials, transfer) by building a new solver from its plan, keeping the particles and the
-        clock.  The constants stay compile-time constants of the new kernels (the playground's
-        sliders), so nothing is read at run time that a scene does not call for."""
+        clock (the playground's sliders).  The new solver's kernels are compiled for its fields
+        (a fresh program's are read from the cache); the materials' numbers, gravity and the FLIP
+        fraction are read at run time from its constants table (``constants.py``), while whether
+        a gravity component or a viscosity is zero stays a compile-time choice."""
         old = self.solver
         self.scene = scene
         self.frame_dt = 1.0 / scene.time.fps

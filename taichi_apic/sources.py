@@ -61,7 +61,7 @@ class ParticleSources:
     ``lo``, ``hi``: the box particles are kept in; ``binning``: the solver's binned P2G
     (a change of the live set asks it to re-sort) or None."""
 
-    def __init__(self, plan, state, solid, lo, hi, binning=None):
+    def __init__(self, plan, state, solid, lo, hi, binning=None, gravity=None):
         self.plan = plan
         self.state = state
         self.dim = plan.dim
@@ -70,6 +70,8 @@ class ParticleSources:
         self.inv_dx = 1.0 / self.dx
         self.cells = tuple(plan.cells)
         self.gravity = tuple(float(g) for g in plan.gravity)
+        self.g_of = gravity          # the solver: its gravity read at run time (``gravity_vector``)
+        self.g_run_time = gravity is not None
         self.x_lo = float(lo)
         self.x_hi = tuple(float(h) for h in hi)
         self.binning = binning
@@ -248,6 +250,8 @@ class ParticleSources:
         thread in a fixed order, so runs are deterministic."""
         s = self.state
         g = ti.Vector([ti.f64(c) for c in ti.static(self.gravity)])
+        if ti.static(self.g_run_time):
+            g = self.g_of.gravity_vector(ti.f64)
         for e in ti.static(self.em):
             for I in ti.grouped(e.occ):
                 e.occ[I] = 0

@@ -50,6 +50,7 @@ compare-and-swap loop, so this is where P2G's time goes.
 
 import taichi as ti
 
+from taichi_apic.constants import compiled_in
 from taichi_apic.grid import GridLayout
 from taichi_apic.stencil import BSpline
 
@@ -97,7 +98,8 @@ def full_modes(order: int, dim: int) -> int:
 @ti.data_oriented
 class Transfer:
     def __init__(self, scheme: str, layout: GridLayout, stencil: BSpline,
-                 flip_alpha: float = 0.95, atomic: bool = True, modes=None, beta: float = 0.0):
+                 flip_alpha: float = 0.95, atomic: bool = True, modes=None, beta: float = 0.0,
+                 consts=None):
         if scheme not in SCHEMES:
             raise ValueError(f"unknown transfer scheme {scheme!r}; allowed: {', '.join(SCHEMES)}")
         self.scheme = scheme
@@ -113,6 +115,13 @@ class Transfer:
         self.flip = scheme in ("flip", "apic_flip")          # FLIP velocity increment (grid v_old)
         self.aflip = scheme == "apic_flip"
         self.beta = float(beta) if self.aflip else 0.0
+        # the blend's numbers read at run time from the solver's table (``constants.py``): another
+        # FLIP fraction or beta compiles nothing; the blend's ends (alpha = 0: the PIC or APIC
+        # velocity, alpha = 1: pure FLIP) and beta = 0 stay compiled in, so alpha = 0 runs the
+        # very arithmetic of APIC (the FLIP increment is not formed)
+        c = consts or compiled_in(self.real)
+        self.alpha_c, self.one_minus_alpha_c = c.add(self.flip_alpha), c.add(1.0 - self.flip_alpha)
+        self.beta_c = c.add(self.beta)
         # PolyPIC: the modes past APIC's (``modes`` counts all of them, APIC's 1 + dim included)
         self.poly = scheme == "polypic"
         self.modes = []
@@ -454,14 +463,16 @@ class Transfer:
         if ti.static(self.stencil.has_constant_D):
             grad_v = B * self.real(self.D_inv)
         v_new = v_pic
-        if ti.static(self.flip):
-            v_new = self.real(self.flip_alpha) * (vp + dv) + self.real(1.0 - self.flip_alpha) * v_pic
+        if ti.static(self.flip and self.flip_alpha == 1.0):
+            v_new = vp + dv
+        elif ti.static(self.flip and self.flip_alpha != 0.0):
+            v_new = self.alpha_c.get() * (vp + dv) + self.one_minus_alpha_c.get() * v_pic
         v_move = v_new
         if ti.static(self.aflip):
             v_move = v_pic
             if ti.static(self.beta != 0.0):
                 # v_p^n - v_PIC^n = v_p^n + sum_i w_ip (v_i - v_i^old) - v_PIC^{n+1}
-                v_move += self.real(self.beta) * (vp + dv - v_pic)
+                v_move += self.beta_c.get() * (vp + dv - v_pic)
         C_new = grad_v
         if ti.static(self.scheme == "rpic"):
             C_new = 0.5 * (grad_v - grad_v.transpose())

@@ -58,18 +58,21 @@ def test_absent_effects_are_not_compiled_or_launched():
 
 
 def test_gravity_and_colliders_are_compiled_out():
-    """A scene without gravity compiles no gravity term.  The kernel would read the solver's
-    ``gravity`` at compile time, so we set it to -9.81 m/s^2 after the plan said 'no gravity':
-    a body at rest must stay exactly at rest (no term is there to read it).  The control run,
-    the same scene with the gravity branch switched on, falls by g t to round-off, which shows
-    the test would see a gravity term if one were compiled in.  No collider is built either."""
+    """A scene without gravity compiles no gravity term.  A gravity term would read the
+    solver's gravity components (``gravity_vector``) when its kernel is compiled, so we set
+    them to -9.81 m/s^2 after the plan said 'no gravity': a body at rest must stay exactly at
+    rest (no term is there to read them).  The control run, the same scene with the gravity
+    branch switched on, falls by g t to round-off, which shows the test would see a gravity
+    term if one were compiled in.  No collider is built either."""
+    from taichi_apic.constants import compiled_in
     rest = {}
     for compiled in (False, True):
         disk = Simulation(scene("rotating_disk_2d.toml"), p2g_mode="atomic")
         s = disk.solver
         assert not disk.plan.has_gravity and not s.has_gravity and s.colliders == []
         assert "gravity" not in disk.plan.describe() and "collider" not in disk.plan.describe()
-        s.gravity = (0.0, -9.81)            # before the first launch: what a compiled term would use
+        # before the first launch: what a compiled term would use
+        s.gravity, s.g_nonzero, s.g_consts = (0.0, -9.81), (False, True), (None, compiled_in(s.real).add(-9.81))
         s.has_gravity = compiled
         s.v.fill(0)
         s.measure_speed()

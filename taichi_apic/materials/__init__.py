@@ -23,6 +23,7 @@ from taichi_apic.materials.water import Water
 MODELS = {"water": Water, "elastic": FixedCorotated, "snow": Snow, "sand": Sand, "viscoplastic": Viscoplastic}
 
 
-def build(spec, dim, real):
-    """The model object for a ``scene.schema.Material``."""
-    return MODELS[spec.model](spec, dim, real)
+def build(spec, dim, real, consts=None):
+    """The model object for a ``scene.schema.Material``; its numbers go into ``consts`` (a
+    solver's ``constants.Constants``, read at run time) or, without one, into the kernels."""
+    return MODELS[spec.model](spec, dim, real, consts)

@@ -7,6 +7,8 @@ tau = P F^T = 2 mu (F - R) F^T + lambda (J - 1) J I   (R from F = R S).
 """
 import taichi as ti
 
+from taichi_apic.constants import compiled_in
+
 
 @ti.func
 def corotated_tau(F, mu, lam, dim: ti.template(), real: ti.template()):
@@ -33,18 +35,18 @@ class FixedCorotated:
     plastic = False
     solid = True
 
-    def __init__(self, spec, dim, real):
+    def __init__(self, spec, dim, real, consts=None):
         self.dim, self.real = dim, real
-        self.mu = float(spec.mu)
-        self.lam = float(spec.lam)
+        c = consts or compiled_in(real)
+        self.mu, self.lam = c.add(spec.mu), c.add(spec.lam)
 
     @ti.func
     def kirchhoff(self, F, J, Jp, C):
-        return corotated_tau(F, self.real(self.mu), self.real(self.lam), self.dim, self.real)
+        return corotated_tau(F, self.mu.get(), self.lam.get(), self.dim, self.real)
 
     @ti.func
     def energy(self, F, J, Jp):
-        return corotated_energy(F, self.real(self.mu), self.real(self.lam), self.dim, self.real)
+        return corotated_energy(F, self.mu.get(), self.lam.get(), self.dim, self.real)
 
     @ti.func
     def plasticity(self, F, Jp, dt):

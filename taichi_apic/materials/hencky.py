@@ -171,9 +171,9 @@ class HenckyElastic:
 
     @ti.func
     def kirchhoff(self, F, J, Jp, C):
-        return hencky_tau(F, self.real(self.mu), self.real(self.lam), self.dim, self.real)
+        return hencky_tau(F, self.mu.get(), self.lam.get(), self.dim, self.real)
 
     @ti.func
     def energy(self, F, J, Jp):
-        return hencky_energy(F, self.real(self.mu), self.real(self.lam), self.dim, self.real)
+        return hencky_energy(F, self.mu.get(), self.lam.get(), self.dim, self.real)
 

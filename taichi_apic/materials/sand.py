@@ -39,6 +39,7 @@ import math
 
 import taichi as ti
 
+from taichi_apic.constants import compiled_in
 from taichi_apic.materials.hencky import SIGMA_FLOOR, HenckyElastic, principal_strain, rebuild
 
 
@@ -67,12 +68,14 @@ class Sand(HenckyElastic):
     solid = True
     EVENTS = ("a return mapping met det F_E <= 0 (the log strain is not finite there)",)
 
-    def __init__(self, spec, dim, real):
+    def __init__(self, spec, dim, real, consts=None):
         self.dim, self.real = dim, real
-        self.mu = float(spec.mu)
-        self.lam = float(spec.lam)
+        c = consts or compiled_in(real)
+        mu, lam = float(spec.mu), float(spec.lam)
+        self.mu, self.lam = c.add(mu), c.add(lam)
         self.alpha = friction_alpha(float(spec.friction_angle))
-        self.cohesion = float(spec.cohesion)
+        self.cohesion = c.add(spec.cohesion)
+        self.cone = c.add((dim * lam + 2.0 * mu) / (2.0 * mu) * self.alpha)   # the return's k
         self.volume_correction = bool(spec.volume_correction)
         self.events = ti.field(ti.i32, 1)       # [degenerate] (see the module docstring)
 
@@ -81,7 +84,7 @@ class Sand(HenckyElastic):
         """Drucker-Prager return mapping of F_E (the three cases of the module docstring)."""
         dim = ti.static(self.dim)
         U, sig, V, eps = principal_strain(F, dim, self.real)
-        c = self.real(self.cohesion)
+        c = self.cohesion.get()
         v = self.real(0.0)                      # the stored dilation log J_p, read back with the correction
         if ti.static(self.volume_correction):
             v = ti.log(Jp)
@@ -95,7 +98,7 @@ class Sand(HenckyElastic):
         else:
             e_hat = e - tr / self.real(float(dim))
             nrm = e_hat.norm()
-            k = self.real((dim * self.lam + 2.0 * self.mu) / (2.0 * self.mu) * self.alpha)
+            k = self.cone.get()
             dg = nrm + k * tr
             if dg > 0:                     # outside the cone: radial return (tr e kept)
                 H = e - (dg / nrm) * e_hat

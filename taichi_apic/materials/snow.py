@@ -19,6 +19,7 @@ Two guards, both reported by the run guard (``guard.py``, check 'snow'):
 """
 import taichi as ti
 
+from taichi_apic.constants import compiled_in
 from taichi_apic.materials.elastic import corotated_energy, corotated_tau
 
 HARDENING_EXP_CAP = 20.0      # h <= e^20: tau stays finite
@@ -32,29 +33,29 @@ class Snow:
     plastic = True
     solid = True
 
-    def __init__(self, spec, dim, real):
+    def __init__(self, spec, dim, real, consts=None):
         self.dim, self.real = dim, real
-        self.mu = float(spec.mu)
-        self.lam = float(spec.lam)
-        self.xi = float(spec.hardening)
-        self.lo = 1.0 - float(spec.theta_c)
-        self.hi = 1.0 + float(spec.theta_s)
+        c = consts or compiled_in(real)
+        self.mu, self.lam = c.add(spec.mu), c.add(spec.lam)
+        self.xi = c.add(spec.hardening)
+        self.lo = c.add(1.0 - float(spec.theta_c))
+        self.hi = c.add(1.0 + float(spec.theta_s))
         self.events = ti.field(ti.i32, 2)       # [inverted, hardening capped] (see module docstring)
 
     @ti.func
     def hardening(self, Jp):
         """h = exp(xi (1 - J_p)), the exponent capped at HARDENING_EXP_CAP (counted in plasticity)."""
-        return ti.exp(ti.min(self.real(self.xi) * (1.0 - Jp), self.real(HARDENING_EXP_CAP)))
+        return ti.exp(ti.min(self.xi.get() * (1.0 - Jp), self.real(HARDENING_EXP_CAP)))
 
     @ti.func
     def kirchhoff(self, F, J, Jp, C):
         h = self.hardening(Jp)
-        return corotated_tau(F, self.real(self.mu) * h, self.real(self.lam) * h, self.dim, self.real)
+        return corotated_tau(F, self.mu.get() * h, self.lam.get() * h, self.dim, self.real)
 
     @ti.func
     def energy(self, F, J, Jp):
         h = self.hardening(Jp)
-        return corotated_energy(F, self.real(self.mu) * h, self.real(self.lam) * h, self.dim, self.real)
+        return corotated_energy(F, self.mu.get() * h, self.lam.get() * h, self.dim, self.real)
 
     @ti.func
     def plasticity(self, F, Jp, dt):
@@ -65,12 +66,12 @@ class Snow:
         for d in ti.static(range(self.dim)):
             s = sig[d, d]
             a = ti.abs(s)
-            a_new = ti.min(ti.max(a, self.real(self.lo)), self.real(self.hi))
+            a_new = ti.min(ti.max(a, self.lo.get()), self.hi.get())
             if a > 0:
                 Jp_new *= a / a_new
             sig[d, d] = -a_new if s < 0 else a_new
         if F.determinant() <= 0:
             self.events[0] += 1
-        if self.real(self.xi) * (1.0 - Jp_new) > self.real(HARDENING_EXP_CAP):
+        if self.xi.get() * (1.0 - Jp_new) > self.real(HARDENING_EXP_CAP):
             self.events[1] += 1
         return U @ sig @ V.transpose(), Jp_new

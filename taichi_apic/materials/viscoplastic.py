@@ -47,6 +47,7 @@ import math
 
 import taichi as ti
 
+from taichi_apic.constants import compiled_in
 from taichi_apic.materials.hencky import SIGMA_FLOOR, HenckyElastic, principal_strain, rebuild
 
 NEWTON_ITERS = 60
@@ -63,13 +64,16 @@ class Viscoplastic(HenckyElastic):
     EVENTS = ("a return mapping met det F_E <= 0 (the log strain is not finite there)",
               f"the Herschel-Bulkley solve did not converge in {NEWTON_ITERS} iterations")
 
-    def __init__(self, spec, dim, real):
+    def __init__(self, spec, dim, real, consts=None):
         self.dim, self.real = dim, real
-        self.mu = float(spec.mu)
-        self.lam = float(spec.lam)
-        self.tau_y = float(spec.yield_stress)
-        self.eta = float(spec.viscosity)
+        c = consts or compiled_in(real)
+        mu = float(spec.mu)
+        self.mu, self.lam = c.add(mu), c.add(spec.lam)
+        self.eta = float(spec.viscosity)            # 0 and n = 1 choose the solve (compiled in)
         self.n = float(spec.flow_index)
+        self.sqrt2_mu, self.two_mu = c.add(SQRT2 * mu), c.add(2.0 * mu)
+        self.sqrt2_tau_y = c.add(SQRT2 * float(spec.yield_stress))
+        self.sqrt2_eta, self.n_c = c.add(SQRT2 * self.eta), c.add(self.n)
         self.events = ti.field(ti.i32, 2)       # [degenerate, not converged]
         f64 = real == ti.f64
         self.tiny = 1e-300 if f64 else 1e-30     # keeps g^n / g finite at g = 0
@@ -78,15 +82,15 @@ class Viscoplastic(HenckyElastic):
     @ti.func
     def shear_rate(self, excess, dt):
         """gamma_dot >= 0 with h(gamma_dot) = 0 (module docstring); excess = s_tr - sqrt(2) tau_Y > 0."""
-        a = self.real(SQRT2 * self.mu) * dt            # h(g) = a g + b g^n - excess
+        a = self.sqrt2_mu.get() * dt            # h(g) = a g + b g^n - excess
         g = self.real(0.0)
         if ti.static(self.eta == 0.0):
             g = excess / a
         elif ti.static(self.n == 1.0):
-            g = excess / (a + self.real(SQRT2 * self.eta))
+            g = excess / (a + self.sqrt2_eta.get())
         else:
-            b = self.real(SQRT2 * self.eta)
-            n = self.real(self.n)
+            b = self.sqrt2_eta.get()
+            n = self.n_c.get()
             lo, hi = self.real(0.0), excess / a
             # start where the larger of the two terms alone would balance the excess
             g = ti.min(hi, ti.pow(excess / b, 1.0 / n))
@@ -119,8 +123,8 @@ class Viscoplastic(HenckyElastic):
         tr = eps.sum()
         e_hat = eps - tr / self.real(float(dim))
         r = e_hat.norm()
-        s_tr = self.real(2.0 * self.mu) * r
-        excess = s_tr - self.real(SQRT2 * self.tau_y)
+        s_tr = self.two_mu.get() * r
+        excess = s_tr - self.sqrt2_tau_y.get()
         H = eps
         if excess > 0:
             g = self.shear_rate(excess, dt)

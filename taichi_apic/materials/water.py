@@ -9,6 +9,8 @@ Only J (volume ratio) is tracked: F's shear part means nothing in a fluid.
 """
 import taichi as ti
 
+from taichi_apic.constants import compiled_in
+
 
 @ti.data_oriented
 class Water:
@@ -17,23 +19,25 @@ class Water:
     plastic = False
     solid = False
 
-    def __init__(self, spec, dim, real):
+    def __init__(self, spec, dim, real, consts=None):
         self.dim, self.real = dim, real
-        self.K = float(spec.bulk_modulus)
+        c = consts or compiled_in(real)
+        K = float(spec.bulk_modulus)
         self.eta = float(spec.viscosity)
         self.uses_velocity_gradient = self.eta > 0.0    # the solver must pass the full grad v
+        self.K, self.half_K, self.eta_c = c.add(K), c.add(0.5 * K), c.add(self.eta)
 
     @ti.func
     def kirchhoff(self, F, J, Jp, C):
         I = ti.Matrix.identity(self.real, self.dim)
-        tau = self.real(self.K) * J * (J - 1.0) * I
+        tau = self.K.get() * J * (J - 1.0) * I
         if ti.static(self.eta > 0.0):
-            tau += self.real(self.eta) * J * (C + C.transpose())
+            tau += self.eta_c.get() * J * (C + C.transpose())
         return tau
 
     @ti.func
     def energy(self, F, J, Jp):
-        return self.real(0.5 * self.K) * (J - 1.0) ** 2
+        return self.half_K.get() * (J - 1.0) ** 2
 
     @ti.func
     def plasticity(self, F, Jp, dt):

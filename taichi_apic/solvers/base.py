@@ -37,9 +37,10 @@ Optional abilities are flags with defaults here, not attributes to probe:
 ``has_loop_choice`` (the constructor takes ``loops`` and calls ``choose_loops``; ``serial``
 tells its step's kernels, and the binned P2G, to serialise their loops).
 """
-from __future__ import annotations
 
 from typing import Callable, Dict, List, Tuple
+
+import taichi as ti
 
 StageCall = Callable[[float, float], None]
 
@@ -74,6 +75,22 @@ class Solver:
         self.boundary = plan.boundary
         self.gravity = tuple(float(g) for g in plan.gravity)
         self.has_gravity = plan.has_gravity
+        # the scene's numbers the kernels read at run time (``constants.py``): another value
+        # of E, the FLIP fraction or gravity compiles nothing.  A zero gravity component
+        # stays compiled in (it adds nothing)
+        from taichi_apic.constants import Constants
+        self.consts = Constants(self.real)
+        self.g_consts = tuple(self.consts.add(g) if g != 0.0 else None for g in self.gravity)
+        self.g_nonzero = tuple(g != 0.0 for g in self.gravity)
+
+    @ti.func
+    def gravity_vector(self, dtype: ti.template()):
+        """The scene's gravity as a ``dtype`` vector (zero components compiled in)."""
+        g = ti.Vector.zero(dtype, self.dim)
+        for a in ti.static(range(self.dim)):
+            if ti.static(self.g_nonzero[a]):
+                g[a] = self.g_consts[a].get_as(dtype)
+        return g
 
     def own_state(self, state):
         """Take ``state`` as this solver's particles; x, v, C, m, material, F, J, Jp, grad_v

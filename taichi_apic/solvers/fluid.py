@@ -150,6 +150,10 @@ class FluidSolver(Solver):
         mu = max(float(m.viscosity) for m in mats)
         self.viscous = bool(plan.viscous) and mu > 0.0
         self.nu = mu / self.rho if self.viscous else 0.0      # kinematic viscosity (m^2/s)
+        # read at run time (``constants.py``): another viscosity or density compiles nothing
+        self.nu_c = self.consts.add(self.nu * self.inv_dx * self.inv_dx)
+        self.inv_fill_c = self.consts.add(1.0 / (2 * dim * self.rho * self.dx ** dim))
+        self.cell_mass_c = self.consts.add(self.rho * self.dx ** dim)
 
         # -- particle state ---------------------------------------------------------
         self.own_state(ParticleState(dim, real, n, poly=plan.poly_extra, dynamic=plan.dynamic))
@@ -163,7 +167,7 @@ class FluidSolver(Solver):
         self.layout = GridLayout("mac", dim, self.cells, self.dx, real,
                                  need_old=self.scheme in ("flip", "apic_flip"))
         self.transfer = Transfer(self.scheme, self.layout, self.stencil, plan.flip_alpha,
-                                 atomic=p2g_mode != "binned", modes=plan.poly_count)
+                                 atomic=p2g_mode != "binned", modes=plan.poly_count, consts=self.consts)
         # the same transfer code as a plain interpolator (RK2 advection): PIC's G2P velocity
         self.sampler = Transfer("pic", self.layout, self.stencil, atomic=True)
         self.flip = self.transfer.flip
@@ -229,13 +233,15 @@ class FluidSolver(Solver):
         if plan.dynamic:
             from taichi_apic.sources import ParticleSources
             solid = self.static_type.to_numpy() != AIR
-            self.sources = ParticleSources(plan, self.state, solid, self.x_lo, self.x_hi, self.binning)
+            self.sources = ParticleSources(plan, self.state, solid, self.x_lo, self.x_hi, self.binning,
+                                           gravity=self)
             self.has_sources = self.sources.has_nozzles
             if self.has_sources:
                 self.src_cell, self.src_box = self.sources.inflow(solid)
                 self.em_on = self.sources.em_on
                 self.em_v = self.sources.em_v
                 self.emitted_energy = self.sources.emitted_energy
+        self.consts.place()
         self.load(seeded)
 
     # ------------------------------------------------------------------ set-up
@@ -578,7 +584,7 @@ class FluidSolver(Solver):
                     f.v_old[I] = u
                 if ti.static(ga != 0.0):
                     if mi > 0:
-                        u += dt * self.real(ga)
+                        u += dt * self.g_consts[a].get()
                 u = self.solid_face(I, a, u)
                 if ti.static(self.has_noslip):
                     u = self.noslip_face(I, a, u)
@@ -606,7 +612,7 @@ class FluidSolver(Solver):
         solid side.  Neighbours j: faces with mass (none across the free surface: zero normal
         gradient); a face at a wall (u = 0) enters as the wall's value; a face inside a solid
         (both sides solid) only for no-slip solids (as 0), else it is left out (free slip)."""
-        k = dt * self.real(self.nu * self.inv_dx * self.inv_dx)
+        k = dt * self.nu_c.get()
         for f in ti.static(self.chan):
             ti.loop_config(serialize=self.serial)
             for I in ti.grouped(f.m):
@@ -640,7 +646,7 @@ class FluidSolver(Solver):
         s = ti.cast(0.0, self.real)
         for f in ti.static(self.chan):
             s += f.m[I] + f.m[I + self.unit(f.a)]
-        return s * self.real(1.0 / (2 * self.dim * self.rho * self.dx ** self.dim)) - self.real(1.0)
+        return s * self.inv_fill_c.get() - self.real(1.0)
 
     @ti.func
     def build_rhs_body(self, dt):
@@ -721,7 +727,7 @@ class FluidSolver(Solver):
                 w -= ti.cast(f.v[I + self.unit(a)], ti.f64)
         if w != 0.0:
             ti.atomic_add(self.emitted_energy[None],
-                          ti.f64(self.rho * self.dx ** self.dim) * ti.cast(self.pressure.p[I], ti.f64) * w)
+                          self.cell_mass_c.get_as(ti.f64) * ti.cast(self.pressure.p[I], ti.f64) * w)
 
     @ti.func
     def add_solid_work(self, I):
@@ -740,7 +746,7 @@ class FluidSolver(Solver):
                     w -= ti.cast(f.v[R], ti.f64)
         if w != 0.0:
             ti.atomic_add(self.collider_work[None],
-                          ti.f64(self.rho * self.dx ** self.dim) * ti.cast(self.pressure.p[I], ti.f64) * w)
+                          self.cell_mass_c.get_as(ti.f64) * ti.cast(self.pressure.p[I], ti.f64) * w)
 
     @ti.func
     def band(self, f: ti.template(), m):

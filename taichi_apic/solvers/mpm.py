@@ -87,8 +87,9 @@ class MPMSolver(Solver):
         used = list(plan.used)
         mats = plan.materials
         self.mat_ids = used
-        self.models = {k: materials_mod.build(mats[k], dim, real) for k in used}
+        self.models = {k: materials_mod.build(mats[k], dim, real, self.consts) for k in used}
         self.rho = {k: float(mats[k].density) for k in used}
+        self.rho_c = {k: self.consts.add(self.rho[k]) for k in used}
         self.single = len(used) == 1
         self.uses_F = any(m.uses_F for m in self.models.values())
         self.uses_J = any(m.uses_J for m in self.models.values())
@@ -118,8 +119,10 @@ class MPMSolver(Solver):
                                  need_old=plan.scheme in ("flip", "apic_flip"), split=True)
         self.grid = self.layout.groups[0]
         self.transfer = Transfer(plan.scheme, self.layout, self.stencil, plan.flip_alpha,
-                                 atomic=(p2g_mode == "atomic"), modes=plan.poly_count, beta=plan.position_beta)
+                                 atomic=(p2g_mode == "atomic"), modes=plan.poly_count, beta=plan.position_beta,
+                                 consts=self.consts)
         self.D_inv = self.transfer.D_inv
+        self.D_inv_rho = {k: self.consts.add(self.D_inv / self.rho[k]) for k in used}   # MLS stress
 
         self.colliders = build_colliders(plan, real)      # mesh/polygon ones: SDF node fields
         self.poses = collider_poses(self.colliders)       # moving ones' frames (None: all static)
@@ -169,7 +172,8 @@ class MPMSolver(Solver):
         if plan.dynamic:       # emitters and sinks (sources.py)
             from taichi_apic.sources import ParticleSources
             self.sources = ParticleSources(plan, self.state, self.solid_cells(), self.x_lo, self.x_hi,
-                                           self.binning)
+                                           self.binning, gravity=self)
+        self.consts.place()
         self.load(seeded)
 
     # ------------------------------------------------------------------ set-up
@@ -253,7 +257,7 @@ class MPMSolver(Solver):
             if ti.static(self.single) or self.material[p] == k:
                 model = self.models[k]
                 tau = model.kirchhoff(F, J, Jp, grad_v)
-                G = (-dt * self.real(self.D_inv / self.rho[k]) * self.m[p]) * tau
+                G = (-dt * self.D_inv_rho[k].get() * self.m[p]) * tau
         return G
 
     @ti.func
@@ -377,7 +381,7 @@ class MPMSolver(Solver):
     @ti.func
     def update_node(self, I, dt):
         """One node of the plain update (``plain_update_body``)."""
-        g = ti.Vector([self.real(c) for c in ti.static(self.gravity)])
+        g = self.gravity_vector(self.real)
         mi = self.grid.m[I]
         vi = ti.Vector.zero(self.real, self.dim)
         dvi = ti.Vector.zero(self.real, self.dim)
@@ -442,7 +446,7 @@ class MPMSolver(Solver):
         free-slip condition).  The ordinary slip projection is not applied (it would zero
         the ghosts' normal velocities).  Nodes farther from the walls than the fold reach
         are unchanged: the interior conserves momentum as before."""
-        g = ti.Vector([self.real(c) for c in ti.static(self.gravity)])
+        g = self.gravity_vector(self.real)
         ti.loop_config(serialize=self.serial)
         for I in ti.grouped(self.grid.m):
             mi = self.grid.m[I]
@@ -680,7 +684,7 @@ class MPMSolver(Solver):
         e = ti.cast(0.0, self.real)
         for k in ti.static(self.mat_ids):
             if ti.static(self.single) or self.material[p] == k:
-                e = self.m[p] / self.real(self.rho[k]) * self.models[k].energy(F, J, Jp)
+                e = self.m[p] / self.rho_c[k].get() * self.models[k].energy(F, J, Jp)
         return e
 
     @ti.kernel

@@ -1,0 +1,86 @@
+"""Scene numbers that kernels read at run time, so that a new value compiles nothing.
+
+Taichi compiles a Python number used in a kernel into the kernel's IR as a constant, and
+its offline cache keys a kernel by its IR: a run that changed only a material's E, the
+FLIP fraction or gravity compiled its substep and its diagnostics again (``jelly_3d`` with
+another E: 4.2 s to the first frame against 2.6 s for a second run of the same scene), and
+a sweep over such a key (``taichi-apic sweep --set materials.jelly.E=...``) paid that for
+every value.  A solver instead keeps these numbers in one small f64 field, written when the
+solver is set up; its kernels read them from there, so every value of such a key shares the
+kernels of the first.
+
+What stays compiled in: whatever changes what a kernel computes (the material model, a
+viscosity or gravity component that is zero, PolyPIC's modes, APIC/FLIP's beta = 0), and
+sizes (the grid, particle counts).  Values reach the kernels as they did as constants: each
+is the Python float the model computed (derived values such as ``1 - alpha`` or
+``2 mu`` in slots of their own), stored in f64 and rounded to the solver's precision where
+it is read: each number a kernel sees is the one it saw compiled in.  Results agree with
+compiled-in numbers to round-off, not bit for bit: LLVM folded compiled-in constants into
+neighbouring arithmetic (f32 runs differ by about 1e-7 relative after a few frames).
+
+Models built without a table (a test's own kernel) keep their numbers compiled in.
+"""
+import numpy as np
+import taichi as ti
+
+
+@ti.data_oriented
+class Constant:
+    """One number of a ``Constants`` table; ``get()`` reads it in a kernel."""
+
+    def __init__(self, table, index, value):
+        self.table, self.index, self.value = table, index, float(value)
+
+    def __float__(self):
+        return self.value
+
+    @ti.func
+    def get(self):
+        """The value in the table's precision."""
+        return self.table.read(self.index, self.table.real)
+
+    @ti.func
+    def get_as(self, dtype: ti.template()):
+        """The value as ``dtype`` (f64 diagnostics read it unrounded)."""
+        return self.table.read(self.index, dtype)
+
+
+@ti.data_oriented
+class Constants:
+    """The numbers a solver's kernels read at run time (``runtime=False``: compiled in)."""
+
+    def __init__(self, real, runtime: bool = True):
+        self.real = real
+        self.runtime = bool(runtime)
+        self.values = []
+        self.field = None
+        self.placed = False         # the values live in ``field`` (else: compiled in)
+
+    def add(self, value) -> Constant:
+        """A new slot holding ``value`` (before ``place``)."""
+        if self.field is not None:
+            raise RuntimeError("Constants.add after place(): the table's size is fixed")
+        self.values.append(float(value))
+        return Constant(self, len(self.values) - 1, value)
+
+    def place(self):
+        """Allocate the table and write its values (once every slot is added; a table
+        that compiles its numbers in, or has none, allocates nothing)."""
+        if self.runtime and self.values and self.field is None:
+            self.field = ti.field(ti.f64, len(self.values))
+            self.field.from_numpy(np.array(self.values, dtype=np.float64))
+            self.placed = True
+
+    @ti.func
+    def read(self, i: ti.template(), dtype: ti.template()):
+        r = dtype(0.0)
+        if ti.static(self.placed):
+            r = ti.cast(self.field[i], dtype)
+        else:
+            r = dtype(ti.static(self.values[i]))
+        return r
+
+
+def compiled_in(real) -> Constants:
+    """A table whose numbers are compiled into the kernels (no field)."""
+    return Constants(real, runtime=False)
