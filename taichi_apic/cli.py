@@ -262,17 +262,43 @@ def _clock(seconds: float) -> str:
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
 
 
-def _compile_key(scene, threads) -> str:
-    """What decides the compiled kernels of a run: the scene (frame count aside), arch,
-    precision, threads, Taichi's version and this package's source files."""
-    import hashlib
+# material numbers the solvers' kernels read at run time (``constants.py``): their values
+# compile nothing; only whether one is 0 or 1 can choose code (a viscosity of 0, n = 1)
+_RUN_TIME_MATERIAL = ("density", "E", "nu", "bulk_modulus", "viscosity", "theta_c", "theta_s", "hardening",
+                      "friction_angle", "cohesion", "yield_stress", "flow_index")
+
+
+def _compiled_in(v: float) -> float:
+    """What of a run-time number reaches the compiled code: 0 and 1 themselves, any other value alike."""
+    return v if v in (0.0, 1.0) else 0.5
+
+
+def _compiled_part(scene):
+    """The scene with its run-time numbers (``constants.py``) and its time section's numbers (dt,
+    cfl and the frame count are kernel arguments or Python-side) set to one value each: two
+    scenes that differ only there run the same kernels."""
     from dataclasses import replace
+
+    from taichi_apic.scene.schema import Time
+    mats = tuple(replace(m, **{k: _compiled_in(float(getattr(m, k))) for k in _RUN_TIME_MATERIAL})
+                 for m in scene.materials)
+    tr = replace(scene.transfer, flip_alpha=_compiled_in(float(scene.transfer.flip_alpha)),
+                 position_beta=_compiled_in(float(scene.transfer.position_beta)))
+    time = Time(dt=None if scene.time.dt is None else 1.0)      # adaptive or fixed may launch other kernels
+    return replace(scene, materials=mats, transfer=tr, time=time,
+                   gravity=tuple(_compiled_in(float(g)) for g in scene.gravity))
+
+
+def _compile_key(scene, threads) -> str:
+    """What decides the compiled kernels of a run: the scene (its run-time numbers aside, see
+    ``_compiled_part``), arch, precision, threads, Taichi's version and this package's source files."""
+    import hashlib
 
     import taichi as ti
 
     from taichi_apic.scene.loader import scene_to_toml
     h = hashlib.sha1()
-    h.update(scene_to_toml(replace(scene, time=replace(scene.time, frames=1))).encode())
+    h.update(scene_to_toml(_compiled_part(scene)).encode())
     h.update(repr((scene.output.arch, scene.output.precision, threads, ti.__version__)).encode())
     pkg = os.path.dirname(os.path.abspath(__file__))
     for root, _, files in sorted(os.walk(pkg)):

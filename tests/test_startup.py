@@ -8,6 +8,7 @@ for every kernel compiled, ``... from cache (key=...)`` for every kernel loaded 
 (and again at each later launch of it); the tests compare the sets of kernel keys
 (``runtime.cache_log_keys``).
 """
+import csv
 import os
 import re
 import signal
@@ -66,6 +67,53 @@ def test_second_process_compiles_no_kernel(scene, tmp_path):
     assert rc == 0, log[-2000:]
     assert not compiled3 and cached3 == cached2, \
         (len(compiled3), len(cached3), [ln for ln in log.splitlines() if "compile_and_cache_kernel" in ln][:5])
+
+
+# a scene's numbers that its kernels read at run time (``constants.py``): materials' numbers,
+# gravity and, given as a transfer name, the FLIP fraction; the edited lines of each scene file
+RUN_TIME_EDITS = {
+    "default.toml": {"E = 3e4": "E = 4.5e4", "bulk_modulus = 1e5": "bulk_modulus = 1.5e5",
+                     "density = 400": "density = 350", "gravity = [0.0, -9.81]": "gravity = [0.0, -7.0]",
+                     "\ncfl = 0.5": "\ncfl = 0.4"},
+    "dam_break_2d.toml": {"density = 1000": "density = 900", "gravity = [0.0, -9.81]": "gravity = [0.0, -7.0]",
+                          "cfl = 0.5": "cfl = 0.4"},
+}
+# what the run computed (wall and pressure-solve seconds aside)
+_TIMED = ("wall_s", "pressure_seconds")
+
+
+def _rows(out):
+    with open(os.path.join(out, "diagnostics.csv"), newline="") as f:
+        return [{k: v for k, v in r.items() if k not in _TIMED} for r in csv.DictReader(f)]
+
+
+@pytest.mark.parametrize("scene", sorted(RUN_TIME_EDITS))
+def test_another_value_of_a_material_number_gravity_or_the_flip_fraction_compiles_no_kernel(scene, tmp_path):
+    text = open(os.path.join(ROOT, "scenes", scene)).read()
+    for old, new in RUN_TIME_EDITS[scene].items():
+        assert text.count(old) == 1, old
+        text = text.replace(old, new)
+    variant = tmp_path / scene
+    variant.write_text(text)
+
+    def args(path, out, alpha):         # run_args joins an absolute path as itself
+        return run_args(str(path), out, "--transfer", f"flip{alpha}")
+
+    cache = tmp_path / "cache"
+    rc, log, compiled, _ = cli(args(scene, tmp_path / "a", 0.9), cache)
+    assert rc == 0, log[-2000:]
+    rc, log, compiled_b, cached_b = cli(args(variant, tmp_path / "b", 0.8), cache)
+    assert rc == 0, log[-2000:]
+    assert not compiled_b, [ln for ln in log.splitlines() if "compile_and_cache_kernel" in ln][:5]
+    assert cached_b == compiled, (len(cached_b), len(compiled))
+    assert "kernels: loading from Taichi's cache" in log
+    # the numbers took effect: the variant in an empty cache of its own (its kernels compiled
+    # for it) computes the same rows, and they differ from the first scene's
+    rc, log, compiled_c, _ = cli(args(variant, tmp_path / "c", 0.8), tmp_path / "cache_c", debug=False)
+    assert rc == 0, log[-2000:]
+    a, b, c = _rows(tmp_path / "a"), _rows(tmp_path / "b"), _rows(tmp_path / "c")
+    assert b == c
+    assert len(b) == 3 and b[1:] != a[1:] and b[2]["kinetic_energy"] != a[2]["kinetic_energy"]
 
 
 def _sigint_as_in_a_terminal():
