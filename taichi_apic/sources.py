@@ -31,6 +31,7 @@ from types import SimpleNamespace
 import numpy as np
 import taichi as ti
 
+from taichi_apic.constants import compiled_in
 from taichi_apic.effects import emitter_rate
 from taichi_apic.grid import inside
 from taichi_apic.hostio import FieldPack
@@ -72,6 +73,9 @@ class ParticleSources:
         self.gravity = tuple(float(g) for g in plan.gravity)
         self.g_of = gravity          # the solver: its gravity read at run time (``gravity_vector``)
         self.g_run_time = gravity is not None
+        # the emitted particles' mass (a material's density) read at run time from the solver's
+        # table (``constants.py``): another density compiles no emit kernel
+        self.consts = gravity.consts if gravity is not None else compiled_in(self.real)
         self.x_lo = float(lo)
         self.x_hi = tuple(float(h) for h in hi)
         self.binning = binning
@@ -144,6 +148,7 @@ class ParticleSources:
                 shape=e.shape, lo=tuple(e.min or ()), hi=tuple(e.max or ()), center=tuple(e.center or ()),
                 radius=float(e.radius or 0.0), mass=float(plan.materials[mat].density) * dx ** dim / e.ppc,
                 mat=mat, slots=len(pts)))
+            em[-1].mass_c = self.consts.add(em[-1].mass)
             k0 += len(pts)
         f = np.float64 if self.real == ti.f64 else np.float32
         self.slot_x = ti.Vector.field(dim, self.real, k0)
@@ -249,9 +254,11 @@ class ParticleSources:
         than the lattice gives it ('rate': at most floor(acc + rate dt)).  The appends run on one
         thread in a fixed order, so runs are deterministic."""
         s = self.state
-        g = ti.Vector([ti.f64(c) for c in ti.static(self.gravity)])
+        g = ti.Vector.zero(ti.f64, self.dim)
         if ti.static(self.g_run_time):
             g = self.g_of.gravity_vector(ti.f64)
+        else:
+            g = ti.Vector([ti.f64(c) for c in ti.static(self.gravity)])
         for e in ti.static(self.em):
             for I in ti.grouped(e.occ):
                 e.occ[I] = 0
@@ -292,7 +299,7 @@ class ParticleSources:
                         budget = ti.min(budget, ti.cast(ti.floor(acc), ti.i32))
                         frac = acc - ti.floor(acc)
                     ve = ti.Vector([self.real(q) for q in ti.static(e.velocity)])
-                    mass = self.real(e.mass)
+                    mass = e.mass_c.get()
                     for k in range(e.k0, e.k1):
                         if budget > 0:
                             sc = self.sub_cell(self.slot_x[k], e)
@@ -307,7 +314,7 @@ class ParticleSources:
                                     e.occ[sc] = 1
                                     budget -= 1
                                     self.tally[0] += 1
-                                    self.emitted_energy[None] += ti.f64(e.mass) * (
+                                    self.emitted_energy[None] += e.mass_c.get_as(ti.f64) * (
                                         0.5 * ve.cast(ti.f64).norm_sqr() - g.dot(xs.cast(ti.f64)))
                                 else:
                                     self.tally[2] += 1

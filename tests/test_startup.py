@@ -75,9 +75,10 @@ RUN_TIME_EDITS = {
     "default.toml": {"E = 3e4": "E = 4.5e4", "bulk_modulus = 1e5": "bulk_modulus = 1.5e5",
                      "density = 400": "density = 350", "gravity = [0.0, -9.81]": "gravity = [0.0, -7.0]",
                      "\ncfl = 0.5": "\ncfl = 0.4"},
-    "dam_break_2d.toml": {"density = 1000": "density = 900", "gravity = [0.0, -9.81]": "gravity = [0.0, -7.0]",
-                          "cfl = 0.5": "cfl = 0.4"},
+    "fountain_2d.toml": {"density = 1000": "density = 900", "gravity = [0.0, -9.81]": "gravity = [0.0, -7.0]",
+                         "cfl = 0.5": "cfl = 0.4"},      # the fluid, with emitters (their mass, g) and a sink
 }
+GRID = {"fountain_2d.toml": ("--grid", "32")}      # at 16 cells its nozzle lies in the wall band
 # what the run computed (wall and pressure-solve seconds aside)
 _TIMED = ("wall_s", "pressure_seconds")
 
@@ -91,13 +92,13 @@ def _rows(out):
 def test_another_value_of_a_material_number_gravity_or_the_flip_fraction_compiles_no_kernel(scene, tmp_path):
     text = open(os.path.join(ROOT, "scenes", scene)).read()
     for old, new in RUN_TIME_EDITS[scene].items():
-        assert text.count(old) == 1, old
+        assert text.count(old) >= 1, old
         text = text.replace(old, new)
     variant = tmp_path / scene
     variant.write_text(text)
 
     def args(path, out, alpha):         # run_args joins an absolute path as itself
-        return run_args(str(path), out, "--transfer", f"flip{alpha}")
+        return run_args(str(path), out, "--transfer", f"flip{alpha}", *GRID.get(scene, ()))
 
     cache = tmp_path / "cache"
     rc, log, compiled, _ = cli(args(scene, tmp_path / "a", 0.9), cache)
