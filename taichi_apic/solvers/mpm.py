@@ -339,7 +339,7 @@ class MPMSolver(Solver):
         else:
             ti.loop_config(serialize=self.serial)
             for I in ti.grouped(self.grid.m):
-                self.update_node(I, dt)
+                self.update_node(I, dt, self.gravity_vector(self.real))
 
     @ti.func
     def join_box(self):
@@ -364,7 +364,9 @@ class MPMSolver(Solver):
 
     @ti.func
     def update_lines(self, l0, l1, dt):
-        """The plain update of lines l0 .. l1-1 of the box ``node_box_u``, serially."""
+        """The plain update of lines l0 .. l1-1 of the box ``node_box_u``, serially (gravity read
+        from the constants table once, not at every node: a node's stores may alias it)."""
+        g = self.gravity_vector(self.real)
         u_lo = self.node_box_u[0]
         ext = ti.max(self.node_box_u[1] - u_lo + 1, 0)
         for line in range(l0, l1):
@@ -376,12 +378,11 @@ class MPMSolver(Solver):
                 r = r // ext[d]
             for j in range(ext[self.dim - 1]):
                 I[self.dim - 1] = u_lo[self.dim - 1] + j
-                self.update_node(I, dt)
+                self.update_node(I, dt, g)
 
     @ti.func
-    def update_node(self, I, dt):
-        """One node of the plain update (``plain_update_body``)."""
-        g = self.gravity_vector(self.real)
+    def update_node(self, I, dt, g):
+        """One node of the plain update (``plain_update_body``); ``g`` the gravity vector."""
         mi = self.grid.m[I]
         vi = ti.Vector.zero(self.real, self.dim)
         dvi = ti.Vector.zero(self.real, self.dim)
