@@ -268,25 +268,21 @@ _RUN_TIME_MATERIAL = ("density", "E", "nu", "bulk_modulus", "viscosity", "theta_
                       "friction_angle", "cohesion", "yield_stress", "flow_index")
 
 
-def _compiled_in(v: float) -> float:
-    """What of a run-time number reaches the compiled code: 0 and 1 themselves, any other value alike."""
-    return v if v in (0.0, 1.0) else 0.5
-
-
 def _compiled_part(scene):
     """The scene with its run-time numbers (``constants.py``) and its time section's numbers (dt,
     cfl and the frame count are kernel arguments or Python-side) set to one value each: two
     scenes that differ only there run the same kernels."""
     from dataclasses import replace
 
+    from taichi_apic.constants import compiled_part
     from taichi_apic.scene.schema import Time
-    mats = tuple(replace(m, **{k: _compiled_in(float(getattr(m, k))) for k in _RUN_TIME_MATERIAL})
+    mats = tuple(replace(m, **{k: compiled_part(getattr(m, k)) for k in _RUN_TIME_MATERIAL})
                  for m in scene.materials)
-    tr = replace(scene.transfer, flip_alpha=_compiled_in(float(scene.transfer.flip_alpha)),
-                 position_beta=_compiled_in(float(scene.transfer.position_beta)))
+    tr = replace(scene.transfer, flip_alpha=compiled_part(scene.transfer.flip_alpha),
+                 position_beta=compiled_part(scene.transfer.position_beta))
     time = Time(dt=None if scene.time.dt is None else 1.0)      # adaptive or fixed may launch other kernels
     return replace(scene, materials=mats, transfer=tr, time=time,
-                   gravity=tuple(_compiled_in(float(g)) for g in scene.gravity))
+                   gravity=tuple(compiled_part(g) for g in scene.gravity))
 
 
 def _compile_key(scene, threads) -> str:

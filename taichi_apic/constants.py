@@ -34,6 +34,12 @@ class Constant:
     def __float__(self):
         return self.value
 
+    def set(self, value):
+        """A new value, which the compiled kernels read from their next launch on (a table
+        that compiles its numbers in refuses: its kernels hold the old value)."""
+        self.table.set(self.index, value)
+        self.value = float(value)
+
     @ti.func
     def get(self):
         """The value in the table's precision."""
@@ -71,6 +77,13 @@ class Constants:
             self.field.from_numpy(np.array(self.values, dtype=np.float64))
             self.placed = True
 
+    def set(self, i: int, value):
+        """Slot ``i`` takes ``value`` (the table is written again: one kernel, the one ``place`` ran)."""
+        if not self.placed:
+            raise RuntimeError("Constants.set: this table's numbers are compiled into the kernels")
+        self.values[i] = float(value)
+        self.field.from_numpy(np.array(self.values, dtype=np.float64))
+
     @ti.func
     def read(self, i: ti.template(), dtype: ti.template()):
         r = dtype(0.0)
@@ -79,6 +92,13 @@ class Constants:
         else:
             r = dtype(ti.static(self.values[i]))
         return r
+
+
+def compiled_part(v: float) -> float:
+    """What of a run-time number reaches the compiled code: 0 and 1 themselves (they may choose
+    code: a zero gravity component, the FLIP blend's ends), any other value alike (0.5)."""
+    v = float(v)
+    return v if v in (0.0, 1.0) else 0.5
 
 
 def compiled_in(real) -> Constants:

@@ -25,7 +25,8 @@ Keys:
            around look_at, right drag pulls (toward the cursor on the plane through look_at)
 
 A slider names its scene key; moving it changes the live scene: ``time.*`` retimes the run,
-gravity, materials and the FLIP fraction rebuild the solver from the new plan keeping the
+as does the FLIP fraction (read at run time; moved to or from 0 or 1, which are compiled in,
+it rebuilds), while gravity and the materials rebuild the solver from the new plan keeping the
 particles (``Simulation.rebuild``, as the transfer switch does), so the step stays as fast as
 a batch run's (a rebuild compiles the new solver's kernels: about 3 s for a 2D scene on 2 cores).  Live, a slider applies when the mouse button is released;
 ``pull.*`` apply at once.
@@ -355,7 +356,8 @@ class Playground:
 
     def apply_pending(self):
         """Apply the slider changes made since the last frame: a new scene validated by the
-        loader; time keys retime the run, anything else rebuilds the solver keeping the state.
+        loader; time keys and a FLIP fraction the kernels read at run time retime the run,
+        anything else rebuilds the solver keeping the state.
         A value the loader refuses (a fixed dt made unstable) is dropped with a notice."""
         if not self.pending:
             return
@@ -369,11 +371,18 @@ class Playground:
             self.notice = f"refused: {' '.join(str(e).split())}"
             self._sync_widgets()
             return
-        if all(k.startswith("time.") for k in values):
-            self.sim.retime(scene)
+        if all(k.startswith("time.") or k == "transfer.flip_alpha" and self._blend_kept(old, scene)
+               for k in values):
+            self.sim.retime(scene)      # the FLIP fraction is read at run time (``constants.py``)
         else:
             self.sim.rebuild(scene)
         self.notice = ", ".join(f"{k} = {v:g}" for k, v in values.items())
+
+    @staticmethod
+    def _blend_kept(old, new) -> bool:
+        """A new FLIP fraction the built kernels read (not to or from 0 or 1, which are compiled in)."""
+        from taichi_apic.constants import compiled_part
+        return compiled_part(old.transfer.flip_alpha) == compiled_part(new.transfer.flip_alpha)
 
     def preview_dt(self, values: dict):
         """The stable dt (s) a scene change would give, from the host's bounds (the velocity CFL

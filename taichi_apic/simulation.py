@@ -120,8 +120,15 @@ class Simulation:
         self.reset_clock()
 
     def retime(self, scene):
-        """Take ``scene``'s time settings (fps, frames, dt, CFL numbers) and pressure tolerance
-        and solver kind: what may change without rebuilding the solver."""
+        """Take ``scene``'s time settings (fps, frames, dt, CFL numbers), pressure tolerance
+        and solver kind, and its FLIP fraction (read at run time, ``constants.py``; 0 and 1 are
+        compiled in, and a change to or from them raises ``ValueError``): what may change
+        without rebuilding the solver."""
+        alpha = float(scene.transfer.flip_alpha)
+        if alpha != self.plan.flip_alpha:
+            if self.plan.scheme in ("flip", "apic_flip"):       # the others never read it
+                self.solver.transfer.set_flip_alpha(alpha)
+            self.plan.flip_alpha = alpha
         self.scene = scene
         self.frame_dt = 1.0 / scene.time.fps
         if scene.solver == "fluid":

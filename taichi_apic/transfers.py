@@ -50,7 +50,7 @@ compare-and-swap loop, so this is where P2G's time goes.
 
 import taichi as ti
 
-from taichi_apic.constants import compiled_in
+from taichi_apic.constants import compiled_in, compiled_part
 from taichi_apic.grid import GridLayout
 from taichi_apic.stencil import BSpline
 
@@ -147,7 +147,20 @@ class Transfer:
         self.D_inv = stencil.D_inv_scale * self.inv_dx ** 2 if stencil.has_constant_D else 0.0
         self.D = 1.0 / self.D_inv if stencil.has_constant_D else 0.0
 
+    def set_flip_alpha(self, alpha):
+        """Another FLIP fraction for the kernels already built (the solver's table holds it).  The
+        blend's ends are compiled in: a fraction of 0 or 1, or a change away from one, needs a
+        new solver (``ValueError``)."""
+        a = float(alpha)
+        if compiled_part(a) != compiled_part(self.flip_alpha):
+            raise ValueError(f"transfer.flip_alpha: {self.flip_alpha:g} -> {a:g} changes the compiled blend "
+                             f"(0 and 1 are compiled in); build a new solver")
+        self.alpha_c.set(a)
+        self.one_minus_alpha_c.set(1.0 - a)
+        self.flip_alpha = a
+
     # -- helpers -----------------------------------------------------------
+
     @ti.func
     def accumulate(self, f: ti.template(), I: ti.template(), val: ti.template()):
         """f[I] += val, atomically or as a plain add (see module docstring)."""

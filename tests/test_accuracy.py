@@ -78,6 +78,22 @@ def test_free_fall_first_order_in_dt_and_sweep_resume(tmp_path):
     assert os.path.getsize(os.path.join(out, "plots", "free_fall_convergence.png")) > 0
 
 
+def test_flip_fractions_share_one_simulation_and_equal_their_own_builds(tmp_path):
+    """The kernels read the FLIP fraction at run time (``constants.py``): flip0.9 and flip0.97
+    run on one Simulation, and flip0.97's row equals that of a sweep that built it alone;
+    flip1 (pure FLIP, compiled in) gets a Simulation of its own."""
+    cfgs = [{"case": "rotating_disk_mpm", "grid": 24, "frames": 4, "transfer": t} for t in ("flip0.9", "flip0.97", "flip1")]
+    run_sweep(cfgs, str(tmp_path / "both"), repeats=1, stages=False, progress=False)
+    run_sweep(cfgs[1:2], str(tmp_path / "alone"), repeats=1, stages=False, progress=False)
+    both, alone = _rows(str(tmp_path / "both")), _rows(str(tmp_path / "alone"))
+    k09, k097, k1 = (config_key(c) for c in cfgs)
+    assert [both[k]["sim_reused"] for k in (k09, k097, k1)] == ["0", "1", "0"]
+    computed = ("error", "energy_err", "L_ratio", "KE_ratio", "steps", "dt_mean")
+    assert all(both[k097][m] == alone[k097][m] for m in computed), \
+        {m: (both[k097][m], alone[k097][m]) for m in computed}
+    assert both[k09]["error"] != both[k097]["error"]
+
+
 def test_hydrostatic_pressure_error_is_first_order_in_dx(tmp_path):
     """The free surface sits at the face between the last fluid and the first air cell, p = 0 is
     imposed at the air cell's centre: p is off by rho g dx / 2 everywhere, first order in dx.

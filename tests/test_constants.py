@@ -53,3 +53,52 @@ def test_a_table_without_numbers_allocates_no_field():
     t = Constants(ti.f64)
     t.place()
     assert t.field is None and not t.placed
+
+
+def test_a_new_value_is_read_by_the_compiled_kernel_at_its_next_launch():
+    r = Reader(Constants(ti.f64))
+    r.read()
+    r.slots[1].set(0.7)
+    r.read()
+    expected = list(VALUES)
+    expected[1] = 0.7
+    np.testing.assert_array_equal(r.as_f64.to_numpy(), np.array(expected))
+    assert float(r.slots[1]) == 0.7
+    fixed = Reader(compiled_in(ti.f64))
+    with pytest.raises(RuntimeError, match="compiled into the kernels"):
+        fixed.slots[0].set(0.7)
+
+
+def test_another_flip_fraction_on_a_built_simulation_equals_a_fresh_build():
+    """Simulation.retime takes a new FLIP fraction into the built kernels: the run then equals,
+    array for array, a Simulation built for that fraction; a fraction of 1 (pure FLIP, compiled
+    in) is refused."""
+    import os
+    from dataclasses import replace
+
+    from taichi_apic.scene.loader import load_scene
+    from taichi_apic.simulation import Simulation
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    base = load_scene(os.path.join(root, "scenes", "jelly_drop_2d.toml"))
+    base = replace(base, domain=replace(base.domain, resolution=24))
+
+    def with_alpha(a):
+        return replace(base, transfer=replace(base.transfer, scheme="flip", flip_alpha=a))
+
+    def run(sim):
+        for _ in range(20):
+            sim.substep(1e-3)
+        return {k: f.to_numpy() for k, f in sim.solver.state.fields().items()}
+
+    reused = Simulation(with_alpha(0.9))
+    first = run(reused)
+    reused.retime(with_alpha(0.97))
+    reused.reset()
+    again = run(reused)
+    fresh = run(Simulation(with_alpha(0.97)))
+    assert again.keys() == fresh.keys()
+    for k in fresh:
+        assert np.array_equal(again[k], fresh[k]), k
+    assert not np.array_equal(first["v"], again["v"])       # the new fraction took effect
+    with pytest.raises(ValueError, match="compiled blend"):
+        reused.retime(with_alpha(1.0))

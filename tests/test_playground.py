@@ -110,3 +110,22 @@ def test_pull_works_on_a_fluid_scene():
     assert np.mean(np.sum(v[near] * r[near], axis=1)) > 0       # toward the cursor
     assert s.max_speed() > max(10 * rest, 1e-2)
     assert s.max_divergence <= s.plan.pressure.tol * s.divergence_before * (1 + 1e-6) + 1e-9
+
+
+def test_a_flip_fraction_slider_applies_to_the_built_solver():
+    """The kernels read the FLIP fraction at run time: a new fraction keeps the solver (no
+    rebuild, nothing compiled) and its transfer reads the new value; moving it to 1 (pure FLIP,
+    compiled in) rebuilds."""
+    from dataclasses import replace
+    scene = apply_overrides(load_scene(os.path.join(ROOT, "scenes", "rotating_disk_2d.toml")), grid=24)
+    scene = replace(scene, transfer=replace(scene.transfer, scheme="flip", flip_alpha=0.9))
+    pg = Playground(Simulation(scene), renderer=None)
+    solver = pg.sim.solver
+    pg.set_value("transfer.flip_alpha", 0.8)
+    pg.apply_pending()
+    assert pg.sim.solver is solver and pg.sim.scene.transfer.flip_alpha == 0.8
+    assert float(solver.transfer.alpha_c) == 0.8 and float(solver.transfer.one_minus_alpha_c) == 1.0 - 0.8
+    assert solver.consts.field[solver.transfer.alpha_c.index] == 0.8
+    pg.set_value("transfer.flip_alpha", 1.0)
+    pg.apply_pending()
+    assert pg.sim.solver is not solver and pg.sim.solver.transfer.flip_alpha == 1.0

@@ -47,7 +47,8 @@ SCENE_DIR = os.environ.get("TAICHI_APIC_VALIDATION_SCENES", os.path.join(ROOT, "
 
 KNOBS = ("transfer", "grid", "ppc", "order", "cfl", "dt", "pressure", "tol", "precision", "frames")
 # knobs that change no compiled kernel or field: a configuration that differs from the
-# previous one only in these reuses its Simulation (reset to the seeded state)
+# previous one only in these, or in a FLIP fraction other than 0 and 1 (``sweep.compiled_transfer``),
+# reuses its Simulation (reset to the seeded state)
 RUNTIME_KNOBS = ("cfl", "dt", "pressure", "tol")
 
 METRICS = ("pos_err", "L_ratio", "KE_ratio", "energy_err", "energy_drift_max", "decay_rate", "decay_exact",

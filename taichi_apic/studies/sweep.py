@@ -90,9 +90,24 @@ def config_key(cfg):
 
 
 def compile_key(cfg):
-    """Configurations with equal compile keys share kernels and fields (differ in run-time knobs only)."""
+    """Configurations with equal compile keys share kernels and fields (differ in run-time knobs
+    only, or in a FLIP fraction other than 0 and 1, which the kernels read at run time)."""
     r = resolve(cfg)
+    r["transfer"] = compiled_transfer(r["transfer"])
     return r["case"] + ":" + ";".join(f"{n}={fmt_value(r[n])}" for n in KEY_KNOBS if n not in RUNTIME_KNOBS)
+
+
+def compiled_transfer(token):
+    """What of a transfer name decides the compiled kernels: 'flip0.9' and 'flip0.95' alike
+    ('flip*'), the blend's ends ('flip1', 'apic_flip0') and every other name themselves."""
+    from taichi_apic.constants import compiled_part
+    from taichi_apic.effects import parse_transfer
+    if not token:
+        return token
+    scheme, v = parse_transfer(token)
+    if scheme in ("flip", "apic_flip") and compiled_part(v) not in (0.0, 1.0):
+        return scheme + "*"
+    return token
 
 
 def label(cfg, knobs=None):
@@ -332,7 +347,8 @@ class Runner:
         return e
 
     def _set_runtime(self, e, case, k):
-        """Run-time knobs on a built Simulation: the time table, the pressure solver."""
+        """Run-time knobs on a built Simulation: the time table, the pressure solver, the FLIP
+        fraction."""
         scene = case.scene(k)
         e.sim.retime(scene)
         return scene
