@@ -20,7 +20,9 @@ recorded with the guard's one-line diagnosis).  Writes:
 * ``DIR/pareto.png``: the first metric's error against wall time, the front drawn
   (needs matplotlib; skipped with a note without it).
 
-``--workers N`` / ``--scheduler ADDRESS`` run the variants on Dask workers (one task per
+Serially each variant runs on a fresh Taichi program too, so one that differs from an earlier
+one only in numbers the kernels read at run time (``constants.py``) loads its kernels from the
+cache.  ``--workers N`` / ``--scheduler ADDRESS`` run the variants on Dask workers (one task per
 variant, each in a fresh Taichi runtime); the task is the same function the serial path
 calls, it writes nothing and returns the summary row and the variant's files, which this
 process writes.  Rows are the same as a serial run's apart from the timing columns.
@@ -592,10 +594,14 @@ def _run_todo(args, variants, todo, arch, finished):
             for i, res in map_calls(cluster, run_one, arg_list, arch=arch, threads=args.threads or 1):
                 finished(todo[i], res)
     elif todo:
-        from taichi_apic import runtime
-        runtime.init(arch, "f32", threads=args.threads)
+        from taichi_apic.studies.distributed import fresh_runtime
         for k in todo:
             name, _values, data = variants[k]
+            # each variant on a fresh Taichi program, as a Dask task is: its fields get the SNode
+            # ids a new process gives them, so a variant that differs from one run before only in
+            # numbers the kernels read at run time (a material's E, gravity, the FLIP fraction,
+            # the CFL number) loads every kernel from the cache instead of compiling them again
+            fresh_runtime(arch, args.threads)
             try:
                 res = run_one(data, args.scene, name, args.images)
             except Exception as e:      # recorded, as a failed task on a worker is; the others go on

@@ -153,3 +153,25 @@ def test_serial_and_dask_workers_give_the_same_rows(tmp_path):
     assert sorted(os.listdir(frames)) == [f"{i:05d}.png" for i in range(4)]      # written by the client
     assert (tmp_path / "serial" / "variants" / "transfer=apic__domain.resolution=24" / "diagnostics.csv").read_text() \
         .splitlines()[1:] != []
+
+
+def test_variants_that_differ_in_run_time_numbers_compile_their_kernels_once(tmp_path):
+    """Each variant runs on a fresh Taichi program, so its fields get the ids a new process
+    gives them: a second and third value of E, gravity and the FLIP fraction load every kernel
+    the first compiled from the cache (Taichi's debug log: no key compiled twice, and each
+    compiled key loaded by the later variants)."""
+    from taichi_apic import runtime
+    env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(tmp_path / "cache"), TI_LOG_LEVEL="debug")
+    argv = ["sweep", DISK, "--set", "materials.rubber.E=2e4,3e4,4e4", "--set", "transfer=flip0.9",
+            "--set", "domain.resolution=24", "--frames", "2", "--out", str(tmp_path / "sw"), "--quiet"]
+    p = subprocess.run([sys.executable, "-m", "taichi_apic"] + argv, cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=300)
+    log = p.stdout + p.stderr
+    assert p.returncode == 0, log[-2000:]
+    lines = [ln for ln in log.splitlines() if "compile_and_cache_kernel" in ln]
+    compiled, loaded = runtime.cache_log_keys(log)
+    assert len(compiled) > 10 and len(lines) == len(compiled), (len(lines), len(compiled))
+    assert compiled <= loaded, sorted(compiled - loaded)[:5]
+    rows = _rows(tmp_path / "sw" / "summary.csv")
+    assert [r["status"] for r in rows] == ["ok"] * 3
+    assert len({r["KE_end_over_max"] + r["L_end_over_start"] for r in rows}) == 3     # E took effect
