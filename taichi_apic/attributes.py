@@ -35,7 +35,8 @@ class StressProbe:
         self.dim = state.dim
         self.real = state.real
         self.mat_ids = list(plan.used)
-        # the materials' numbers read at run time, as the solver's (``constants.py``)
+        # the materials' numbers read at run time from a table of the probe's own, as the
+        # solver's kernels read theirs (``constants.py``)
         self.consts = Constants(self.real)
         self.models = {k: materials_mod.build(plan.materials[k], self.dim, self.real, self.consts)
                        for k in self.mat_ids}

@@ -276,13 +276,16 @@ def _compiled_part(scene):
 
     from taichi_apic.constants import compiled_part
     from taichi_apic.scene.schema import Time
+    def zero_or_not(v):         # gravity components and beta choose code only by being zero
+        return 0.0 if float(v) == 0.0 else 0.5
     mats = tuple(replace(m, **{k: compiled_part(getattr(m, k)) for k in _RUN_TIME_MATERIAL})
                  for m in scene.materials)
-    tr = replace(scene.transfer, flip_alpha=compiled_part(scene.transfer.flip_alpha),
-                 position_beta=compiled_part(scene.transfer.position_beta))
+    t = scene.transfer
+    alpha = compiled_part(t.flip_alpha) if t.scheme in ("flip", "apic_flip") else 0.5   # the others never read it
+    tr = replace(t, flip_alpha=alpha, position_beta=zero_or_not(t.position_beta))
     time = Time(dt=None if scene.time.dt is None else 1.0)      # adaptive or fixed may launch other kernels
     return replace(scene, materials=mats, transfer=tr, time=time,
-                   gravity=tuple(compiled_part(g) for g in scene.gravity))
+                   gravity=tuple(zero_or_not(g) for g in scene.gravity))
 
 
 def _compile_key(scene, threads) -> str:

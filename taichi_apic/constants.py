@@ -10,8 +10,10 @@ solver is set up; its kernels read them from there, so every value of such a key
 kernels of the first.
 
 What stays compiled in: whatever changes what a kernel computes (the material model, a
-viscosity or gravity component that is zero, PolyPIC's modes, APIC/FLIP's beta = 0), and
-sizes (the grid, particle counts).  Values reach the kernels as they did as constants: each
+viscosity or gravity component that is zero, Herschel-Bulkley n = 1, PolyPIC's modes,
+APIC/FLIP's beta = 0, the FLIP blend's ends alpha = 0 and 1), and sizes (the grid, particle
+counts).  A solver adds its slots while it is built and calls ``place()`` once after the last
+(a table never placed keeps its numbers compiled in, and ``set`` refuses).  Values reach the kernels as they did as constants: each
 is the Python float the model computed (derived values such as ``1 - alpha`` or
 ``2 mu`` in slots of their own), stored in f64 and rounded to the solver's precision where
 it is read: each number a kernel sees is the one it saw compiled in.  Results agree with

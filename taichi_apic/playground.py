@@ -27,8 +27,9 @@ Keys:
 A slider names its scene key; moving it changes the live scene: ``time.*`` retimes the run,
 as does the FLIP fraction (read at run time; moved to or from 0 or 1, which are compiled in,
 it rebuilds), while gravity and the materials rebuild the solver from the new plan keeping the
-particles (``Simulation.rebuild``, as the transfer switch does), so the step stays as fast as
-a batch run's (a rebuild compiles the new solver's kernels: about 3 s for a 2D scene on 2 cores).  Live, a slider applies when the mouse button is released;
+particles (``Simulation.rebuild``, as the transfer switch does: a zero gravity component or
+viscosity chooses code, and the solver's Python-side bounds, the stable dt among them, follow
+the materials); a rebuild compiles the new solver's kernels (about 3 s for a 2D scene on 2 cores).  Live, a slider applies when the mouse button is released;
 ``pull.*`` apply at once.
 
 Headless replay (``--gui --headless --events FILE``): the same window with
@@ -619,7 +620,8 @@ class Playground:
             self._record({"type": "drag", "button": button, "from": list(last), "to": list(last)})
             self.drag(button, last, last)
         self._dragged = False
-        # sliders: applied once the mouse button is up (each change of a constant recompiles);
+        # sliders: applied once the mouse button is up (a rebuild compiles; the FLIP fraction and
+        # time keys apply to the built kernels);
         # while E or nu is dragged, the dt label previews the new material's stable dt
         held = gui.is_pressed(ti.GUI.LMB)
         if not held:

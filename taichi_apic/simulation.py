@@ -121,9 +121,10 @@ class Simulation:
 
     def retime(self, scene):
         """Take ``scene``'s time settings (fps, frames, dt, CFL numbers), pressure tolerance
-        and solver kind, and its FLIP fraction (read at run time, ``constants.py``; 0 and 1 are
-        compiled in, and a change to or from them raises ``ValueError``): what may change
-        without rebuilding the solver."""
+        and solver kind, and its FLIP fraction (read at run time, ``constants.py``; with flip and
+        apic_flip a change to or from 0 or 1, which are compiled in, raises ``ValueError``; the
+        other schemes never read it): what may change without rebuilding the solver.  Other
+        differences of ``scene`` (gravity, materials) do not reach the solver: rebuild for those."""
         alpha = float(scene.transfer.flip_alpha)
         if alpha != self.plan.flip_alpha:
             if self.plan.scheme in ("flip", "apic_flip"):       # the others never read it

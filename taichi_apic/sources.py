@@ -60,7 +60,9 @@ class ParticleSources:
 
     ``solid``: bool per cell, True where no particle may be emitted (walls, colliders);
     ``lo``, ``hi``: the box particles are kept in; ``binning``: the solver's binned P2G
-    (a change of the live set asks it to re-sort) or None."""
+    (a change of the live set asks it to re-sort) or None; ``gravity``: the solver, whose
+    ``gravity_vector`` and constants table (``constants.py``) the emit kernel reads, or None
+    (gravity and the emitted mass compiled in)."""
 
     def __init__(self, plan, state, solid, lo, hi, binning=None, gravity=None):
         self.plan = plan

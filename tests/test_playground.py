@@ -114,8 +114,8 @@ def test_pull_works_on_a_fluid_scene():
 
 def test_a_flip_fraction_slider_applies_to_the_built_solver():
     """The kernels read the FLIP fraction at run time: a new fraction keeps the solver (no
-    rebuild, nothing compiled) and its transfer reads the new value; moving it to 1 (pure FLIP,
-    compiled in) rebuilds."""
+    rebuild) and writes alpha and 1 - alpha into its table on the device, and the next frame
+    runs; moving it to 1 (pure FLIP, compiled in) rebuilds."""
     from dataclasses import replace
     scene = apply_overrides(load_scene(os.path.join(ROOT, "scenes", "rotating_disk_2d.toml")), grid=24)
     scene = replace(scene, transfer=replace(scene.transfer, scheme="flip", flip_alpha=0.9))
@@ -124,8 +124,10 @@ def test_a_flip_fraction_slider_applies_to_the_built_solver():
     pg.set_value("transfer.flip_alpha", 0.8)
     pg.apply_pending()
     assert pg.sim.solver is solver and pg.sim.scene.transfer.flip_alpha == 0.8
-    assert float(solver.transfer.alpha_c) == 0.8 and float(solver.transfer.one_minus_alpha_c) == 1.0 - 0.8
-    assert solver.consts.field[solver.transfer.alpha_c.index] == 0.8
+    table = solver.consts.field.to_numpy()
+    assert table[solver.transfer.alpha_c.index] == 0.8 and table[solver.transfer.one_minus_alpha_c.index] == 1.0 - 0.8
+    pg.sim.advance_frame()
+    assert pg.sim.frame == 1 and np.isfinite(solver.v.to_numpy()).all()
     pg.set_value("transfer.flip_alpha", 1.0)
     pg.apply_pending()
     assert pg.sim.solver is not solver and pg.sim.solver.transfer.flip_alpha == 1.0

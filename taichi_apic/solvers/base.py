@@ -77,7 +77,8 @@ class Solver:
         self.has_gravity = plan.has_gravity
         # the scene's numbers the kernels read at run time (``constants.py``): another value
         # of E, the FLIP fraction or gravity compiles nothing.  A zero gravity component
-        # stays compiled in (it adds nothing)
+        # stays compiled in (it adds nothing).  A solver adds its own slots while it is built
+        # and calls ``self.consts.place()`` after the last, before its first launch
         from taichi_apic.constants import Constants
         self.consts = Constants(self.real)
         self.g_consts = tuple(self.consts.add(g) if g != 0.0 else None for g in self.gravity)

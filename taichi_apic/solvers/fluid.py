@@ -573,6 +573,9 @@ class FluidSolver(Solver):
                     lo[d] = 0
                     ext[d] = f.shape[d]
                     count *= ext[d]
+            g_a = ti.cast(0.0, self.real)      # read from the constants table once, not at every face
+            if ti.static(ga != 0.0):
+                g_a = self.g_consts[a].get()
             ti.loop_config(serialize=self.serial)
             for t in range(count):
                 I = self.band_face(lo, ext, t)
@@ -584,7 +587,7 @@ class FluidSolver(Solver):
                     f.v_old[I] = u
                 if ti.static(ga != 0.0):
                     if mi > 0:
-                        u += dt * self.g_consts[a].get()
+                        u += dt * g_a
                 u = self.solid_face(I, a, u)
                 if ti.static(self.has_noslip):
                     u = self.noslip_face(I, a, u)

@@ -337,9 +337,10 @@ class MPMSolver(Solver):
                     t = it // TASK
                     self.update_lines(lines * t // T, lines * (t + 1) // T, dt)
         else:
+            g = self.gravity_vector(self.real)      # read once, not at every node
             ti.loop_config(serialize=self.serial)
             for I in ti.grouped(self.grid.m):
-                self.update_node(I, dt, self.gravity_vector(self.real))
+                self.update_node(I, dt, g)
 
     @ti.func
     def join_box(self):

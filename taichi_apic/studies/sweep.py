@@ -104,9 +104,11 @@ def compiled_transfer(token):
     from taichi_apic.effects import parse_transfer
     if not token:
         return token
+    from taichi_apic.effects import transfer_token
     scheme, v = parse_transfer(token)
-    if scheme in ("flip", "apic_flip") and compiled_part(v) not in (0.0, 1.0):
-        return scheme + "*"
+    if scheme in ("flip", "apic_flip"):
+        c = compiled_part(v)
+        return scheme + "*" if c not in (0.0, 1.0) else transfer_token(scheme, c)    # 'flip' is 'flip1'
     return token
 
 
