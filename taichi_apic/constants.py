@@ -30,17 +30,16 @@ import taichi as ti
 class Constant:
     """One number of a ``Constants`` table; ``get()`` reads it in a kernel."""
 
-    def __init__(self, table, index, value):
-        self.table, self.index, self.value = table, index, float(value)
+    def __init__(self, table, index):
+        self.table, self.index = table, index
 
     def __float__(self):
-        return self.value
+        return self.table.values[self.index]
 
     def set(self, value):
         """A new value, which the compiled kernels read from their next launch on (a table
         that compiles its numbers in refuses: its kernels hold the old value)."""
         self.table.set(self.index, value)
-        self.value = float(value)
 
     @ti.func
     def get(self):
@@ -69,21 +68,24 @@ class Constants:
         if self.field is not None:
             raise RuntimeError("Constants.add after place(): the table's size is fixed")
         self.values.append(float(value))
-        return Constant(self, len(self.values) - 1, value)
+        return Constant(self, len(self.values) - 1)
 
     def place(self):
         """Allocate the table and write its values (once every slot is added; a table
         that compiles its numbers in, or has none, allocates nothing)."""
         if self.runtime and self.values and self.field is None:
             self.field = ti.field(ti.f64, len(self.values))
-            self.field.from_numpy(np.array(self.values, dtype=np.float64))
             self.placed = True
+            self._upload()
 
     def set(self, i: int, value):
         """Slot ``i`` takes ``value`` (the table is written again: one kernel, the one ``place`` ran)."""
         if not self.placed:
             raise RuntimeError("Constants.set: this table's numbers are compiled into the kernels")
         self.values[i] = float(value)
+        self._upload()
+
+    def _upload(self):
         self.field.from_numpy(np.array(self.values, dtype=np.float64))
 
     @ti.func

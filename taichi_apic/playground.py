@@ -372,18 +372,14 @@ class Playground:
             self.notice = f"refused: {' '.join(str(e).split())}"
             self._sync_widgets()
             return
-        if all(k.startswith("time.") or k == "transfer.flip_alpha" and self._blend_kept(old, scene)
-               for k in values):
-            self.sim.retime(scene)      # the FLIP fraction is read at run time (``constants.py``)
+        if all(k.startswith("time.") or k == "transfer.flip_alpha" for k in values):
+            try:
+                self.sim.retime(scene)      # the FLIP fraction is read at run time (``constants.py``)
+            except ValueError:              # moved to or from 0 or 1, which are compiled in
+                self.sim.rebuild(scene)
         else:
             self.sim.rebuild(scene)
         self.notice = ", ".join(f"{k} = {v:g}" for k, v in values.items())
-
-    @staticmethod
-    def _blend_kept(old, new) -> bool:
-        """A new FLIP fraction the built kernels read (not to or from 0 or 1, which are compiled in)."""
-        from taichi_apic.constants import compiled_part
-        return compiled_part(old.transfer.flip_alpha) == compiled_part(new.transfer.flip_alpha)
 
     def preview_dt(self, values: dict):
         """The stable dt (s) a scene change would give, from the host's bounds (the velocity CFL

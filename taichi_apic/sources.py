@@ -31,7 +31,6 @@ from types import SimpleNamespace
 import numpy as np
 import taichi as ti
 
-from taichi_apic.constants import compiled_in
 from taichi_apic.effects import emitter_rate
 from taichi_apic.grid import inside
 from taichi_apic.hostio import FieldPack
@@ -60,11 +59,10 @@ class ParticleSources:
 
     ``solid``: bool per cell, True where no particle may be emitted (walls, colliders);
     ``lo``, ``hi``: the box particles are kept in; ``binning``: the solver's binned P2G
-    (a change of the live set asks it to re-sort) or None; ``gravity``: the solver, whose
-    ``gravity_vector`` and constants table (``constants.py``) the emit kernel reads, or None
-    (gravity and the emitted mass compiled in)."""
+    (a change of the live set asks it to re-sort) or None; ``solver``: the solver they serve,
+    whose ``gravity_vector`` and constants table (``constants.py``) the emit kernel reads."""
 
-    def __init__(self, plan, state, solid, lo, hi, binning=None, gravity=None):
+    def __init__(self, plan, state, solid, lo, hi, binning, solver):
         self.plan = plan
         self.state = state
         self.dim = plan.dim
@@ -72,12 +70,10 @@ class ParticleSources:
         self.dx = float(plan.dx)
         self.inv_dx = 1.0 / self.dx
         self.cells = tuple(plan.cells)
-        self.gravity = tuple(float(g) for g in plan.gravity)
-        self.g_of = gravity          # the solver: its gravity read at run time (``gravity_vector``)
-        self.g_run_time = gravity is not None
+        self.solver = solver         # its gravity read at run time (``gravity_vector``)
         # the emitted particles' mass (a material's density) read at run time from the solver's
         # table (``constants.py``): another density compiles no emit kernel
-        self.consts = gravity.consts if gravity is not None else compiled_in(self.real)
+        self.consts = solver.consts
         self.x_lo = float(lo)
         self.x_hi = tuple(float(h) for h in hi)
         self.binning = binning
@@ -256,11 +252,7 @@ class ParticleSources:
         than the lattice gives it ('rate': at most floor(acc + rate dt)).  The appends run on one
         thread in a fixed order, so runs are deterministic."""
         s = self.state
-        g = ti.Vector.zero(ti.f64, self.dim)
-        if ti.static(self.g_run_time):
-            g = self.g_of.gravity_vector(ti.f64)
-        else:
-            g = ti.Vector([ti.f64(c) for c in ti.static(self.gravity)])
+        g = self.solver.gravity_vector(ti.f64)
         for e in ti.static(self.em):
             for I in ti.grouped(e.occ):
                 e.occ[I] = 0

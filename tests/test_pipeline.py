@@ -72,7 +72,7 @@ def test_gravity_and_colliders_are_compiled_out():
         assert not disk.plan.has_gravity and not s.has_gravity and s.colliders == []
         assert "gravity" not in disk.plan.describe() and "collider" not in disk.plan.describe()
         # before the first launch: what a compiled term would use
-        s.gravity, s.g_nonzero, s.g_consts = (0.0, -9.81), (False, True), (None, compiled_in(s.real).add(-9.81))
+        s.gravity, s.g_consts = (0.0, -9.81), (None, compiled_in(s.real).add(-9.81))
         s.has_gravity = compiled
         s.v.fill(0)
         s.measure_speed()

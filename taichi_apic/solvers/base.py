@@ -82,14 +82,13 @@ class Solver:
         from taichi_apic.constants import Constants
         self.consts = Constants(self.real)
         self.g_consts = tuple(self.consts.add(g) if g != 0.0 else None for g in self.gravity)
-        self.g_nonzero = tuple(g != 0.0 for g in self.gravity)
 
     @ti.func
     def gravity_vector(self, dtype: ti.template()):
         """The scene's gravity as a ``dtype`` vector (zero components compiled in)."""
         g = ti.Vector.zero(dtype, self.dim)
         for a in ti.static(range(self.dim)):
-            if ti.static(self.g_nonzero[a]):
+            if ti.static(self.gravity[a] != 0.0):
                 g[a] = self.g_consts[a].get_as(dtype)
         return g
 

@@ -233,8 +233,7 @@ class FluidSolver(Solver):
         if plan.dynamic:
             from taichi_apic.sources import ParticleSources
             solid = self.static_type.to_numpy() != AIR
-            self.sources = ParticleSources(plan, self.state, solid, self.x_lo, self.x_hi, self.binning,
-                                           gravity=self)
+            self.sources = ParticleSources(plan, self.state, solid, self.x_lo, self.x_hi, self.binning, self)
             self.has_sources = self.sources.has_nozzles
             if self.has_sources:
                 self.src_cell, self.src_box = self.sources.inflow(solid)

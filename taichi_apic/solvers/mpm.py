@@ -172,7 +172,7 @@ class MPMSolver(Solver):
         if plan.dynamic:       # emitters and sinks (sources.py)
             from taichi_apic.sources import ParticleSources
             self.sources = ParticleSources(plan, self.state, self.solid_cells(), self.x_lo, self.x_hi,
-                                           self.binning, gravity=self)
+                                           self.binning, self)
         self.consts.place()
         self.load(seeded)
 

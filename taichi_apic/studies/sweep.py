@@ -101,10 +101,9 @@ def compiled_transfer(token):
     """What of a transfer name decides the compiled kernels: 'flip0.9' and 'flip0.95' alike
     ('flip*'), the blend's ends ('flip1', 'apic_flip0') and every other name themselves."""
     from taichi_apic.constants import compiled_part
-    from taichi_apic.effects import parse_transfer
+    from taichi_apic.effects import parse_transfer, transfer_token
     if not token:
         return token
-    from taichi_apic.effects import transfer_token
     scheme, v = parse_transfer(token)
     if scheme in ("flip", "apic_flip"):
         c = compiled_part(v)
