@@ -38,8 +38,8 @@ class StressProbe:
         # the materials' numbers read at run time from a table of the probe's own, as the
         # solver's kernels read theirs (``constants.py``)
         self.consts = Constants(self.real)
-        self.models = {k: materials_mod.build(plan.materials[k], self.dim, self.real, self.consts)
-                       for k in self.mat_ids}
+        self.models, self.groups = materials_mod.build_groups(plan.materials, self.mat_ids, self.dim,
+                                                              self.real, self.consts)
         self.vol = ti.field(self.real, state.n)          # J: volume ratio
         self.pressure = ti.field(self.real, state.n)
         self.von_mises = ti.field(self.real, state.n)
@@ -56,10 +56,10 @@ class StressProbe:
             F, J, Jp, grad_v = st.deformation(p)
             tau = ti.Matrix.zero(self.real, dim, dim)
             vol = J
-            for k in ti.static(self.mat_ids):
-                if st.material[p] == k:
-                    tau = self.models[k].kirchhoff(F, J, Jp, grad_v)
-                    if ti.static(self.models[k].solid):
+            for g in ti.static(self.groups):
+                if g.holds(st.material[p]):
+                    tau = g.model.kirchhoff(F, J, Jp, grad_v, g.row(st.material[p]))
+                    if ti.static(g.model.solid):
                         vol = F.determinant()
             sigma = tau / vol
             mean = sigma.trace() / dim

@@ -32,6 +32,7 @@ class Constant:
 
     def __init__(self, table, index):
         self.table, self.index = table, index
+        self.offsets = (0,)     # a shared row's slots: row r reads index + offsets[r] (``rows``)
 
     def __float__(self):
         return self.table.values[self.index]
@@ -41,15 +42,23 @@ class Constant:
         that compiles its numbers in refuses: its kernels hold the old value)."""
         self.table.set(self.index, value)
 
-    @ti.func
-    def get(self):
-        """The value in the table's precision."""
-        return self.table.read(self.index, self.table.real)
+    def rows(self, others):
+        """This slot stands for a row of slots from here on: row 0 is its own, row r the r-th of
+        ``others`` (Constants of the same table), read by ``get(r)`` with r known only at run
+        time: the materials of one model share one compiled branch (``materials.group``)."""
+        if not self.table.runtime or any(o.table is not self.table for o in others):
+            raise ValueError("Constant.rows: a row's slots must be read at run time from one table")
+        self.offsets = (0,) + tuple(o.index - self.index for o in others)
 
     @ti.func
-    def get_as(self, dtype: ti.template()):
+    def get(self, row=0):
+        """The value in the table's precision (of row ``row`` where the slot has rows)."""
+        return self.table.read_row(self.index, self.offsets, row, self.table.real)
+
+    @ti.func
+    def get_as(self, dtype: ti.template(), row=0):
         """The value as ``dtype`` (f64 diagnostics read it unrounded)."""
-        return self.table.read(self.index, dtype)
+        return self.table.read_row(self.index, self.offsets, row, dtype)
 
 
 @ti.data_oriented
@@ -95,6 +104,20 @@ class Constants:
             r = ti.cast(self.field[i], dtype)
         else:
             r = dtype(ti.static(self.values[i]))
+        return r
+
+    @ti.func
+    def read_row(self, i: ti.template(), offsets: ti.template(), row, dtype: ti.template()):
+        """Slot ``i``, or with rows slot i + offsets[row] (row an i32 of the kernel's)."""
+        r = dtype(0.0)
+        if ti.static(len(offsets) == 1):
+            r = self.read(i, dtype)
+        else:
+            j = i
+            for q in ti.static(range(1, len(offsets))):
+                if row == q:
+                    j = i + offsets[q]
+            r = ti.cast(self.field[j], dtype)
         return r
 
 

@@ -8,11 +8,11 @@ configurations alternate ``--rounds`` times (so slow minutes of a shared machine
 both), and the table gives each one's lowest and median time per substep.
 
     python tools/bench_scene.py [--scenes snow_3d,jelly_3d] [--frames 3] [--rounds 2]
-                                [--loops serial,parallel] [--against DIR]
+                                [--loops serial,parallel] [--against DIR[,DIR]]
 
 ``--loops`` lists the loop modes to compare (``runtime.serial_loops``' choice when left
-out: ``auto``); ``--against DIR`` adds another checkout (an older commit, say:
-``git worktree add DIR REV``), imported from DIR with this environment's Python.
+out: ``auto``); ``--against DIR[,DIR...]`` adds other checkouts (older commits, say:
+``git worktree add DIR REV``), each imported from its DIR with this environment's Python.
 """
 import argparse
 import json
@@ -63,13 +63,13 @@ def main():
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--loops", default="auto", help="comma-separated: auto, serial, parallel")
-    ap.add_argument("--against", help="another checkout to time beside this one")
+    ap.add_argument("--against", help="other checkouts to time beside this one (comma-separated)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.worker:
         worker(a.worker, a.scenes, a.frames, a.loops)
         return
-    trees = [ROOT] + ([os.path.abspath(a.against)] if a.against else [])
+    trees = [ROOT] + ([os.path.abspath(d) for d in a.against.split(",")] if a.against else [])
     configs = [(t, m) for t in trees for m in a.loops.split(",")]
     print(f"# step of shipped scenes: {a.frames} frames timed after one, {a.rounds} rounds alternating, "
           f"load average {os.getloadavg()[0]:.2f}")

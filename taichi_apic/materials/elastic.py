@@ -41,13 +41,13 @@ class FixedCorotated:
         self.mu, self.lam = c.add(spec.mu), c.add(spec.lam)
 
     @ti.func
-    def kirchhoff(self, F, J, Jp, C):
-        return corotated_tau(F, self.mu.get(), self.lam.get(), self.dim, self.real)
+    def kirchhoff(self, F, J, Jp, C, row=0):
+        return corotated_tau(F, self.mu.get(row), self.lam.get(row), self.dim, self.real)
 
     @ti.func
-    def energy(self, F, J, Jp):
-        return corotated_energy(F, self.mu.get(), self.lam.get(), self.dim, self.real)
+    def energy(self, F, J, Jp, row=0):
+        return corotated_energy(F, self.mu.get(row), self.lam.get(row), self.dim, self.real)
 
     @ti.func
-    def plasticity(self, F, Jp, dt):
+    def plasticity(self, F, Jp, dt, row=0):
         return F, Jp

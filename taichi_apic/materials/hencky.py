@@ -170,10 +170,10 @@ class HenckyElastic:
     model's ``mu`` and ``lam`` (its ``plasticity`` is its own)."""
 
     @ti.func
-    def kirchhoff(self, F, J, Jp, C):
-        return hencky_tau(F, self.mu.get(), self.lam.get(), self.dim, self.real)
+    def kirchhoff(self, F, J, Jp, C, row=0):
+        return hencky_tau(F, self.mu.get(row), self.lam.get(row), self.dim, self.real)
 
     @ti.func
-    def energy(self, F, J, Jp):
-        return hencky_energy(F, self.mu.get(), self.lam.get(), self.dim, self.real)
+    def energy(self, F, J, Jp, row=0):
+        return hencky_energy(F, self.mu.get(row), self.lam.get(row), self.dim, self.real)
 

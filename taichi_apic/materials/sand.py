@@ -40,6 +40,7 @@ import math
 import taichi as ti
 
 from taichi_apic.constants import compiled_in
+from taichi_apic.materials.group import CountsEvents
 from taichi_apic.materials.hencky import SIGMA_FLOOR, HenckyElastic, principal_strain, rebuild
 
 
@@ -60,7 +61,7 @@ def plane_slope_limit(phi_degrees: float) -> float:
 
 
 @ti.data_oriented
-class Sand(HenckyElastic):
+class Sand(HenckyElastic, CountsEvents):
     uses_F = True
     uses_J = False
     uses_velocity_gradient = False
@@ -80,11 +81,11 @@ class Sand(HenckyElastic):
         self.events = ti.field(ti.i32, 1)       # [degenerate] (see the module docstring)
 
     @ti.func
-    def plasticity(self, F, Jp, dt):
+    def plasticity(self, F, Jp, dt, row=0):
         """Drucker-Prager return mapping of F_E (the three cases of the module docstring)."""
         dim = ti.static(self.dim)
         U, sig, V, eps = principal_strain(F, dim, self.real)
-        c = self.cohesion.get()
+        c = self.cohesion.get(row)
         v = self.real(0.0)                      # the stored dilation log J_p, read back with the correction
         if ti.static(self.volume_correction):
             v = ti.log(Jp)
@@ -98,12 +99,12 @@ class Sand(HenckyElastic):
         else:
             e_hat = e - tr / self.real(float(dim))
             nrm = e_hat.norm()
-            k = self.cone.get()
+            k = self.cone.get(row)
             dg = nrm + k * tr
             if dg > 0:                     # outside the cone: radial return (tr e kept)
                 H = e - (dg / nrm) * e_hat
             if ti.static(self.volume_correction):
                 Jp_new = self.real(1.0)         # the stored dilation is now in the elastic state
         if F.determinant() <= 0 or ti.abs(sig).min() < self.real(SIGMA_FLOOR):
-            self.events[0] += 1
+            self.count(row, 0)
         return rebuild(U, sig, V, H + c, dim, self.real), Jp_new

@@ -21,12 +21,13 @@ import taichi as ti
 
 from taichi_apic.constants import compiled_in
 from taichi_apic.materials.elastic import corotated_energy, corotated_tau
+from taichi_apic.materials.group import CountsEvents
 
 HARDENING_EXP_CAP = 20.0      # h <= e^20: tau stays finite
 
 
 @ti.data_oriented
-class Snow:
+class Snow(CountsEvents):
     uses_F = True
     uses_J = False
     uses_velocity_gradient = False
@@ -43,22 +44,22 @@ class Snow:
         self.events = ti.field(ti.i32, 2)       # [inverted, hardening capped] (see module docstring)
 
     @ti.func
-    def hardening(self, Jp):
+    def hardening(self, Jp, row=0):
         """h = exp(xi (1 - J_p)), the exponent capped at HARDENING_EXP_CAP (counted in plasticity)."""
-        return ti.exp(ti.min(self.xi.get() * (1.0 - Jp), self.real(HARDENING_EXP_CAP)))
+        return ti.exp(ti.min(self.xi.get(row) * (1.0 - Jp), self.real(HARDENING_EXP_CAP)))
 
     @ti.func
-    def kirchhoff(self, F, J, Jp, C):
-        h = self.hardening(Jp)
-        return corotated_tau(F, self.mu.get() * h, self.lam.get() * h, self.dim, self.real)
+    def kirchhoff(self, F, J, Jp, C, row=0):
+        h = self.hardening(Jp, row)
+        return corotated_tau(F, self.mu.get(row) * h, self.lam.get(row) * h, self.dim, self.real)
 
     @ti.func
-    def energy(self, F, J, Jp):
-        h = self.hardening(Jp)
-        return corotated_energy(F, self.mu.get() * h, self.lam.get() * h, self.dim, self.real)
+    def energy(self, F, J, Jp, row=0):
+        h = self.hardening(Jp, row)
+        return corotated_energy(F, self.mu.get(row) * h, self.lam.get(row) * h, self.dim, self.real)
 
     @ti.func
-    def plasticity(self, F, Jp, dt):
+    def plasticity(self, F, Jp, dt, row=0):
         """Clamp singular values: |sigma_i| <- clamp(|sigma_i|, 1 - theta_c, 1 + theta_s), sign kept;
         J_p *= |sigma_i| / |sigma_i|_new, so J_p stays positive (see the module docstring)."""
         U, sig, V = ti.svd(F, self.real)
@@ -66,12 +67,12 @@ class Snow:
         for d in ti.static(range(self.dim)):
             s = sig[d, d]
             a = ti.abs(s)
-            a_new = ti.min(ti.max(a, self.lo.get()), self.hi.get())
+            a_new = ti.min(ti.max(a, self.lo.get(row)), self.hi.get(row))
             if a > 0:
                 Jp_new *= a / a_new
             sig[d, d] = -a_new if s < 0 else a_new
         if F.determinant() <= 0:
-            self.events[0] += 1
-        if self.xi.get() * (1.0 - Jp_new) > self.real(HARDENING_EXP_CAP):
-            self.events[1] += 1
+            self.count(row, 0)
+        if self.xi.get(row) * (1.0 - Jp_new) > self.real(HARDENING_EXP_CAP):
+            self.count(row, 1)
         return U @ sig @ V.transpose(), Jp_new

@@ -48,6 +48,7 @@ import math
 import taichi as ti
 
 from taichi_apic.constants import compiled_in
+from taichi_apic.materials.group import CountsEvents
 from taichi_apic.materials.hencky import SIGMA_FLOOR, HenckyElastic, principal_strain, rebuild
 
 NEWTON_ITERS = 60
@@ -55,7 +56,7 @@ SQRT2 = math.sqrt(2.0)
 
 
 @ti.data_oriented
-class Viscoplastic(HenckyElastic):
+class Viscoplastic(HenckyElastic, CountsEvents):
     uses_F = True
     uses_J = False
     uses_velocity_gradient = False
@@ -80,17 +81,17 @@ class Viscoplastic(HenckyElastic):
         self.ulp = 2.2e-16 if f64 else 1.2e-7
 
     @ti.func
-    def shear_rate(self, excess, dt):
+    def shear_rate(self, excess, dt, row=0):
         """gamma_dot >= 0 with h(gamma_dot) = 0 (module docstring); excess = s_tr - sqrt(2) tau_Y > 0."""
-        a = self.sqrt2_mu.get() * dt            # h(g) = a g + b g^n - excess
+        a = self.sqrt2_mu.get(row) * dt            # h(g) = a g + b g^n - excess
         g = self.real(0.0)
         if ti.static(self.eta == 0.0):
             g = excess / a
         elif ti.static(self.n == 1.0):
-            g = excess / (a + self.sqrt2_eta.get())
+            g = excess / (a + self.sqrt2_eta.get(row))
         else:
-            b = self.sqrt2_eta.get()
-            n = self.n_c.get()
+            b = self.sqrt2_eta.get(row)
+            n = self.n_c.get(row)
             lo, hi = self.real(0.0), excess / a
             # start where the larger of the two terms alone would balance the excess
             g = ti.min(hi, ti.pow(excess / b, 1.0 / n))
@@ -112,24 +113,24 @@ class Viscoplastic(HenckyElastic):
                         done = True
                     g = g_new
             if not done:
-                self.events[1] += 1
+                self.count(row, 1)
         return g
 
     @ti.func
-    def plasticity(self, F, Jp, dt):
+    def plasticity(self, F, Jp, dt, row=0):
         """Von Mises return with the Herschel-Bulkley overstress (module docstring)."""
         dim = ti.static(self.dim)
         U, sig, V, eps = principal_strain(F, dim, self.real)
         tr = eps.sum()
         e_hat = eps - tr / self.real(float(dim))
         r = e_hat.norm()
-        s_tr = self.two_mu.get() * r
-        excess = s_tr - self.sqrt2_tau_y.get()
+        s_tr = self.two_mu.get(row) * r
+        excess = s_tr - self.sqrt2_tau_y.get(row)
         H = eps
         if excess > 0:
-            g = self.shear_rate(excess, dt)
+            g = self.shear_rate(excess, dt, row)
             r_new = r - g * dt / self.real(SQRT2)       # ||e^|| after the flow: ||D_p|| dt = g dt / sqrt(2)
             H = tr / self.real(float(dim)) + (r_new / r) * e_hat
         if F.determinant() <= 0 or ti.abs(sig).min() < self.real(SIGMA_FLOOR):
-            self.events[0] += 1
+            self.count(row, 0)
         return rebuild(U, sig, V, H, dim, self.real), Jp

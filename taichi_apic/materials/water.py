@@ -28,17 +28,17 @@ class Water:
         self.K, self.half_K, self.eta_c = c.add(K), c.add(0.5 * K), c.add(self.eta)
 
     @ti.func
-    def kirchhoff(self, F, J, Jp, C):
+    def kirchhoff(self, F, J, Jp, C, row=0):
         I = ti.Matrix.identity(self.real, self.dim)
-        tau = self.K.get() * J * (J - 1.0) * I
+        tau = self.K.get(row) * J * (J - 1.0) * I
         if ti.static(self.eta > 0.0):
-            tau += self.eta_c.get() * J * (C + C.transpose())
+            tau += self.eta_c.get(row) * J * (C + C.transpose())
         return tau
 
     @ti.func
-    def energy(self, F, J, Jp):
-        return self.half_K.get() * (J - 1.0) ** 2
+    def energy(self, F, J, Jp, row=0):
+        return self.half_K.get(row) * (J - 1.0) ** 2
 
     @ti.func
-    def plasticity(self, F, Jp, dt):
+    def plasticity(self, F, Jp, dt, row=0):
         return F, Jp

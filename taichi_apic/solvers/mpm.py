@@ -87,10 +87,12 @@ class MPMSolver(Solver):
         used = list(plan.used)
         mats = plan.materials
         self.mat_ids = used
-        self.models = {k: materials_mod.build(mats[k], dim, real, self.consts) for k in used}
+        # each material's model; the kernels branch over groups of materials whose code is
+        # alike (``materials.group``): one branch, each number read from the material's row
+        self.models, self.groups = materials_mod.build_groups(mats, used, dim, real, self.consts)
         self.rho = {k: float(mats[k].density) for k in used}
-        self.rho_c = {k: self.consts.add(self.rho[k]) for k in used}
-        self.single = len(used) == 1
+        self.rho_c = [g.slot(self.consts, [self.rho[k] for k in g.ids]) for g in self.groups]
+        self.single = len(self.groups) == 1
         self.uses_F = any(m.uses_F for m in self.models.values())
         self.uses_J = any(m.uses_J for m in self.models.values())
         self.plastic = any(m.plastic for m in self.models.values())
@@ -122,7 +124,8 @@ class MPMSolver(Solver):
                                  atomic=(p2g_mode == "atomic"), modes=plan.poly_count, beta=plan.position_beta,
                                  consts=self.consts)
         self.D_inv = self.transfer.D_inv
-        self.D_inv_rho = {k: self.consts.add(self.D_inv / self.rho[k]) for k in used}   # MLS stress
+        self.D_inv_rho = [g.slot(self.consts, [self.D_inv / self.rho[k] for k in g.ids])    # MLS stress
+                          for g in self.groups]
 
         self.colliders = build_colliders(plan, real)      # mesh/polygon ones: SDF node fields
         self.poses = collider_poses(self.colliders)       # moving ones' frames (None: all static)
@@ -253,11 +256,11 @@ class MPMSolver(Solver):
         (whose C_p is skew only) the ``grad_v`` kept for viscous materials."""
         F, J, Jp, grad_v = self.state.deformation(p)
         G = ti.Matrix.zero(self.real, self.dim, self.dim)
-        for k in ti.static(self.mat_ids):
-            if ti.static(self.single) or self.material[p] == k:
-                model = self.models[k]
-                tau = model.kirchhoff(F, J, Jp, grad_v)
-                G = (-dt * self.D_inv_rho[k].get() * self.m[p]) * tau
+        for i, g in ti.static(enumerate(self.groups)):
+            if ti.static(self.single) or g.holds(self.material[p]):
+                row = g.row(self.material[p])
+                tau = g.model.kirchhoff(F, J, Jp, grad_v, row)
+                G = (-dt * self.D_inv_rho[i].get(row) * self.m[p]) * tau
         return G
 
     @ti.func
@@ -577,14 +580,15 @@ class MPMSolver(Solver):
     def plastic_particle(self, p, dt):
         """One particle's return mapping; returns its hardening factor (1 if it has none)."""
         h = self.real(1.0)
-        for k in ti.static(self.mat_ids):
-            model = self.models[k]
+        for g in ti.static(self.groups):
+            model = g.model
             if ti.static(model.plastic):
-                if ti.static(self.single) or self.material[p] == k:
-                    F, Jp = model.plasticity(self.F[p], self.Jp[p], dt)
+                if ti.static(self.single) or g.holds(self.material[p]):
+                    row = g.row(self.material[p])
+                    F, Jp = model.plasticity(self.F[p], self.Jp[p], dt, row)
                     self.F[p], self.Jp[p] = F, Jp
                     if ti.static(hasattr(model, "hardening")):
-                        h = model.hardening(Jp)
+                        h = model.hardening(Jp, row)
         return h
 
     @ti.kernel
@@ -684,9 +688,10 @@ class MPMSolver(Solver):
         if ti.static(self.plastic):
             Jp = self.Jp[p]
         e = ti.cast(0.0, self.real)
-        for k in ti.static(self.mat_ids):
-            if ti.static(self.single) or self.material[p] == k:
-                e = self.m[p] / self.rho_c[k].get() * self.models[k].energy(F, J, Jp)
+        for i, g in ti.static(enumerate(self.groups)):
+            if ti.static(self.single) or g.holds(self.material[p]):
+                row = g.row(self.material[p])
+                e = self.m[p] / self.rho_c[i].get(row) * g.model.energy(F, J, Jp, row)
         return e
 
     @ti.kernel
