@@ -262,42 +262,17 @@ def _clock(seconds: float) -> str:
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
 
 
-# material numbers the solvers' kernels read at run time (``constants.py``): their values
-# compile nothing; only whether one is 0 or 1 can choose code (a viscosity of 0, n = 1)
-_RUN_TIME_MATERIAL = ("density", "E", "nu", "bulk_modulus", "viscosity", "theta_c", "theta_s", "hardening",
-                      "friction_angle", "cohesion", "yield_stress", "flow_index")
-
-
-def _compiled_part(scene):
-    """The scene with its run-time numbers (``constants.py``) and its time section's numbers (dt,
-    cfl and the frame count are kernel arguments or Python-side) set to one value each: two
-    scenes that differ only there run the same kernels."""
-    from dataclasses import replace
-
-    from taichi_apic.constants import compiled_part
-    from taichi_apic.scene.schema import Time
-    def zero_or_not(v):         # gravity components and beta choose code only by being zero
-        return 0.0 if float(v) == 0.0 else 0.5
-    mats = tuple(replace(m, **{k: compiled_part(getattr(m, k)) for k in _RUN_TIME_MATERIAL})
-                 for m in scene.materials)
-    t = scene.transfer
-    alpha = compiled_part(t.flip_alpha) if t.scheme in ("flip", "apic_flip") else 0.5   # the others never read it
-    tr = replace(t, flip_alpha=alpha, position_beta=zero_or_not(t.position_beta))
-    time = Time(dt=None if scene.time.dt is None else 1.0)      # adaptive or fixed may launch other kernels
-    return replace(scene, materials=mats, transfer=tr, time=time,
-                   gravity=tuple(zero_or_not(g) for g in scene.gravity))
-
-
 def _compile_key(scene, threads) -> str:
     """What decides the compiled kernels of a run: the scene (its run-time numbers aside, see
-    ``_compiled_part``), arch, precision, threads, Taichi's version and this package's source files."""
+    ``constants.compiled_scene``), arch, precision, threads, Taichi's version and this package's source files."""
     import hashlib
 
     import taichi as ti
 
+    from taichi_apic.constants import compiled_scene
     from taichi_apic.scene.loader import scene_to_toml
     h = hashlib.sha1()
-    h.update(scene_to_toml(_compiled_part(scene)).encode())
+    h.update(scene_to_toml(compiled_scene(scene)).encode())
     h.update(repr((scene.output.arch, scene.output.precision, threads, ti.__version__)).encode())
     pkg = os.path.dirname(os.path.abspath(__file__))
     for root, _, files in sorted(os.walk(pkg)):

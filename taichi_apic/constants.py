@@ -65,9 +65,10 @@ class Constant:
 class Constants:
     """The numbers a solver's kernels read at run time (``runtime=False``: compiled in)."""
 
-    def __init__(self, real, runtime: bool = True):
+    def __init__(self, real, runtime: bool = True, numbers_only: bool = False):
         self.real = real
-        self.runtime = bool(runtime)
+        self.runtime = bool(runtime) and not numbers_only
+        self.numbers_only = bool(numbers_only)   # collects a model's numbers: no fields for it (``renumber``)
         self.values = []
         self.field = None
         self.placed = False         # the values live in ``field`` (else: compiled in)
@@ -92,6 +93,16 @@ class Constants:
         if not self.placed:
             raise RuntimeError("Constants.set: this table's numbers are compiled into the kernels")
         self.values[i] = float(value)
+        self._upload()
+
+    def update(self, values):
+        """Several slots at once ({index: value}), written to the table in one upload."""
+        if not values:
+            return
+        if not self.placed:
+            raise RuntimeError("Constants.update: this table's numbers are compiled into the kernels")
+        for i, v in values.items():
+            self.values[i] = float(v)
         self._upload()
 
     def _upload(self):
@@ -131,3 +142,29 @@ def compiled_part(v: float) -> float:
 def compiled_in(real) -> Constants:
     """A table whose numbers are compiled into the kernels (no field)."""
     return Constants(real, runtime=False)
+
+
+# the material keys whose numbers the kernels read from the table (gravity, the FLIP fraction
+# and ASFLIP's beta too, and the time section's numbers are kernel arguments or Python-side)
+RUN_TIME_MATERIAL = ("density", "E", "nu", "bulk_modulus", "viscosity", "theta_c", "theta_s", "hardening",
+                     "friction_angle", "cohesion", "yield_stress", "flow_index")
+
+
+def compiled_scene(scene):
+    """The scene with its run-time numbers and its time section's numbers set to one value each
+    (0 and 1 kept where they choose code): two scenes that differ only there run the same
+    kernels (the CLI's compile key, ``Simulation.update``)."""
+    from dataclasses import replace
+
+    from taichi_apic.scene.schema import Time
+
+    def zero_or_not(v):         # gravity components and beta choose code only by being zero
+        return 0.0 if float(v) == 0.0 else 0.5
+    mats = tuple(replace(m, **{k: compiled_part(getattr(m, k)) for k in RUN_TIME_MATERIAL})
+                 for m in scene.materials)
+    t = scene.transfer
+    alpha = compiled_part(t.flip_alpha) if t.scheme in ("flip", "apic_flip") else 0.5   # the others never read it
+    tr = replace(t, flip_alpha=alpha, position_beta=zero_or_not(t.position_beta))
+    time = Time(dt=None if scene.time.dt is None else 1.0)      # adaptive or fixed may launch other kernels
+    return replace(scene, materials=mats, transfer=tr, time=time,
+                   gravity=tuple(zero_or_not(g) for g in scene.gravity))

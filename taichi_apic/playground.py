@@ -24,12 +24,14 @@ Keys:
     mouse  2D: left drag pulls the material toward the cursor; 3D: left drag orbits the camera
            around look_at, right drag pulls (toward the cursor on the plane through look_at)
 
-A slider names its scene key; moving it changes the live scene: ``time.*`` retimes the run,
-as does the FLIP fraction (read at run time; moved to or from 0 or 1, which are compiled in,
-it rebuilds), while gravity and the materials rebuild the solver from the new plan keeping the
-particles (``Simulation.rebuild``, as the transfer switch does: a zero gravity component or
-viscosity chooses code, and the solver's Python-side bounds, the stable dt among them, follow
-the materials); a rebuild compiles the new solver's kernels (about 3 s for a 2D scene on 2 cores).  Live, a slider applies when the mouse button is released;
+A slider names its scene key; moving it changes the live scene on the built solver
+(``Simulation.update``: the kernels read the time settings, the FLIP fraction, gravity and the
+materials' E and nu from the solver's table, ``constants.py``, and the solver's Python-side
+bounds, the stable dt among them, follow the materials), compiling nothing; a value that
+changes compiled code (a gravity component to or from zero, the FLIP fraction to or from 0 or
+1) rebuilds the solver from the new plan keeping the particles (``Simulation.rebuild``, as the
+transfer switch does), which compiles the new solver's kernels (about 3 s for a 2D scene on 2
+cores).  Live, a slider applies when the mouse button is released;
 ``pull.*`` apply at once.
 
 Headless replay (``--gui --headless --events FILE``): the same window with
@@ -357,8 +359,8 @@ class Playground:
 
     def apply_pending(self):
         """Apply the slider changes made since the last frame: a new scene validated by the
-        loader; time keys and a FLIP fraction the kernels read at run time retime the run,
-        anything else rebuilds the solver keeping the state.
+        loader, taken by the built solver (``Simulation.update``), or by a new one keeping the
+        state where a value changes compiled code (``Simulation.rebuild``).
         A value the loader refuses (a fixed dt made unstable) is dropped with a notice."""
         if not self.pending:
             return
@@ -372,12 +374,9 @@ class Playground:
             self.notice = f"refused: {' '.join(str(e).split())}"
             self._sync_widgets()
             return
-        if all(k.startswith("time.") or k == "transfer.flip_alpha" for k in values):
-            try:
-                self.sim.retime(scene)      # the FLIP fraction is read at run time (``constants.py``)
-            except ValueError:              # moved to or from 0 or 1, which are compiled in
-                self.sim.rebuild(scene)
-        else:
+        try:
+            self.sim.update(scene)          # every slider's number is read at run time (``constants.py``)
+        except ValueError:                  # a zero, or the FLIP blend's ends, are compiled in
             self.sim.rebuild(scene)
         self.notice = ", ".join(f"{k} = {v:g}" for k, v in values.items())
 
@@ -616,8 +615,8 @@ class Playground:
             self._record({"type": "drag", "button": button, "from": list(last), "to": list(last)})
             self.drag(button, last, last)
         self._dragged = False
-        # sliders: applied once the mouse button is up (a rebuild compiles; the FLIP fraction and
-        # time keys apply to the built kernels);
+        # sliders: applied once the mouse button is up (the built kernels take them; a value
+        # that changes compiled code rebuilds, which compiles);
         # while E or nu is dragged, the dt label previews the new material's stable dt
         held = gui.is_pressed(ti.GUI.LMB)
         if not held:

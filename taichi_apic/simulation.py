@@ -84,8 +84,8 @@ class Simulation:
         self._build_solver()
         self.reset_clock()
 
-    def _plan(self):
-        return effects.plan(self.scene, extra=self.extra_stages, solver_stages=self.solver_cls.plan_stages)
+    def _plan(self, scene=None):
+        return effects.plan(scene or self.scene, extra=self.extra_stages, solver_stages=self.solver_cls.plan_stages)
 
     def _build_solver(self):
         kw = {} if self.loops is None else {"loops": self.loops}
@@ -124,7 +124,8 @@ class Simulation:
         and solver kind, and its FLIP fraction (read at run time, ``constants.py``; with flip and
         apic_flip a change to or from 0 or 1, which are compiled in, raises ``ValueError``; the
         other schemes never read it): what may change without rebuilding the solver.  Other
-        differences of ``scene`` (gravity, materials) do not reach the solver: rebuild for those."""
+        differences of ``scene`` (gravity, materials) do not reach the solver: ``update`` takes
+        those too."""
         alpha = float(scene.transfer.flip_alpha)
         if alpha != self.plan.flip_alpha:
             if self.plan.scheme in ("flip", "apic_flip"):       # the others never read it
@@ -137,6 +138,31 @@ class Simulation:
             self.plan.pressure = ps
             self.solver.pressure.kind = ps.kind
             self.solver.pressure.tol = ps.tol
+
+    def update(self, scene):
+        """Take every run-time number of ``scene`` on the built solver, keeping the particles and
+        the clock, and compiling nothing: the time settings, pressure settings and FLIP fraction
+        (``retime``), gravity and the materials' numbers (``Solver.renumber``, ``constants.py``).
+        Raises ``ValueError``, having changed nothing, where ``scene`` differs in anything else,
+        in what a number compiles (a zero gravity component or viscosity, the FLIP blend's ends),
+        or in a material's density (the particles' masses were seeded from it): ``rebuild``."""
+        from dataclasses import fields
+        from dataclasses import replace as with_
+
+        from taichi_apic.constants import compiled_scene
+        new, old = (with_(compiled_scene(sc), time=None, pressure=None) for sc in (scene, self.scene))
+        for f in fields(new):
+            a, b = getattr(new, f.name), getattr(old, f.name)
+            if a != b:
+                what = f.name
+                if f.name == "materials" and len(a) == len(b):
+                    what = next(f"materials.{m.name}" for m, n in zip(a, b) if m != n)
+                raise ValueError(f"{what}: the change reaches what the kernels compile (a model, a zero, "
+                                 f"the FLIP blend's ends, a size, a body, ...); build a new solver")
+        plan = self._plan(scene)
+        self.solver.renumber(plan)
+        self.retime(scene)
+        self.plan = plan
 
     def with_stages(self, stages) -> "Simulation":
         """A new simulation of the same scene, seeding, precision and P2G mode whose plan also

@@ -102,3 +102,82 @@ def test_another_flip_fraction_on_a_built_simulation_equals_a_fresh_build():
     assert not np.array_equal(first["v"], again["v"])       # the new fraction took effect
     with pytest.raises(ValueError, match="compiled blend"):
         reused.retime(with_alpha(1.0))
+
+
+def _state(sim, substeps=20, dt=2e-4):
+    for _ in range(substeps):
+        sim.substep(dt)
+    return {k: f.to_numpy() for k, f in sim.solver.state.fields().items()}
+
+
+def test_new_materials_and_gravity_on_a_built_simulation_equal_a_fresh_build():
+    """Simulation.update takes every solid's E and nu, snow's clamp and hardening, water's bulk
+    modulus and gravity into the built kernels (three models: water, jelly, snow): the solver is
+    kept, its stable dt follows the new materials, and the run from the seeded state equals, array
+    for array, a Simulation built for the new scene; the new numbers took effect."""
+    import os
+    from dataclasses import replace
+
+    from taichi_apic.scene.loader import load_scene
+    from taichi_apic.simulation import Simulation
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    base = load_scene(os.path.join(root, "scenes", "default.toml"))
+    base = replace(base, domain=replace(base.domain, resolution=24))
+
+    def stiffer(m):
+        if m.model == "water":
+            return replace(m, bulk_modulus=0.7 * m.bulk_modulus)
+        m = replace(m, E=1.6 * m.E, nu=0.27)
+        return replace(m, theta_c=0.03, theta_s=0.006, hardening=6.0) if m.model == "snow" else m
+    new = replace(base, materials=tuple(stiffer(m) for m in base.materials),
+                  gravity=(0.0, 0.6 * base.gravity[1]))
+    assert {m.model for m in new.materials} == {"water", "elastic", "snow"}
+
+    sim = Simulation(base)
+    solver = sim.solver
+    first = _state(sim)
+    sim.update(new)
+    sim.reset()
+    again = _state(sim)
+    fresh = Simulation(new)
+    assert sim.solver is solver and sim.scene is new
+    assert solver.stable_dt(0.5, 0.5, 1e-2) == fresh.solver.stable_dt(0.5, 0.5, 1e-2)
+    fresh_state = _state(fresh)
+    for k in fresh_state:
+        assert np.array_equal(again[k], fresh_state[k]), k
+    assert not np.array_equal(first["v"], again["v"])       # the new numbers took effect
+
+
+def test_an_update_that_changes_compiled_code_or_the_seeded_masses_is_refused_and_changes_nothing():
+    """A gravity component to zero, a viscosity from zero, a density (it seeded the particles'
+    masses) and any material change on the fluid solver (which takes its water's numbers only
+    when built): ValueError naming the key, the table and the scene as they were."""
+    import os
+    from dataclasses import replace
+
+    from taichi_apic.scene.loader import apply_overrides, load_scene
+    from taichi_apic.simulation import Simulation
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    base = apply_overrides(load_scene(os.path.join(root, "scenes", "default.toml")), grid=24)
+    water = base.material_index("water")
+
+    def with_water(**kw):
+        return replace(base, materials=tuple(replace(m, **kw) if i == water else m
+                                             for i, m in enumerate(base.materials)))
+    sim = Simulation(base)
+    table = sim.solver.consts.field.to_numpy()
+    for bad, what in ((replace(base, gravity=(0.0, 0.0)), "gravity"),
+                      (with_water(viscosity=0.5), "materials.water"),
+                      (with_water(density=900.0), "materials.water.density")):
+        with pytest.raises(ValueError, match=what.replace(".", r"\.") + ":"):
+            sim.update(bad)
+        assert sim.scene is base and np.array_equal(sim.solver.consts.field.to_numpy(), table)
+    fluid = apply_overrides(load_scene(os.path.join(root, "scenes", "dam_break_2d.toml")), grid=16)
+    fsim = Simulation(fluid)
+    ftable = fsim.solver.consts.field.to_numpy()
+    heavier = replace(fluid, materials=tuple(replace(m, density=1.1 * m.density) for m in fluid.materials))
+    with pytest.raises(ValueError, match="fluid solver takes its materials' numbers only when built"):
+        fsim.update(heavier)
+    assert np.array_equal(fsim.solver.consts.field.to_numpy(), ftable)
+    fsim.update(replace(fluid, gravity=(0.0, -3.0)))         # gravity it takes
+    assert fsim.solver.consts.field.to_numpy()[fsim.solver.g_consts[1].index] == -3.0

@@ -131,3 +131,28 @@ def test_a_flip_fraction_slider_applies_to_the_built_solver():
     pg.set_value("transfer.flip_alpha", 1.0)
     pg.apply_pending()
     assert pg.sim.solver is not solver and pg.sim.solver.transfer.flip_alpha == 1.0
+
+
+def test_material_and_gravity_sliders_apply_to_the_built_solver():
+    """E, nu and gravity are read at run time: moving them keeps the solver (nothing compiles),
+    the jelly's new mu = E / (2 (1 + nu)) is in its table on the device and the stable dt follows
+    the stiffer jelly at once; a gravity component moved to zero (compiled out) rebuilds."""
+    scene = apply_overrides(load_scene(os.path.join(ROOT, "scenes", "jelly_drop_2d.toml")), grid=24)
+    pg = Playground(Simulation(scene), renderer=None)
+    solver = pg.sim.solver
+    dt0 = pg.stable_dt()
+    for key, value in (("materials.stiff_jelly.E", 3.2e5), ("materials.stiff_jelly.nu", 0.3), ("gravity[1]", -4.0)):
+        pg.set_value(key, value)
+    pg.apply_pending()
+    assert pg.sim.solver is solver
+    k = scene.material_index("stiff_jelly")
+    table = solver.consts.field.to_numpy()
+    assert table[solver.models[k].mu.index] == 3.2e5 / (2 * 1.3)
+    assert table[solver.g_consts[1].index] == -4.0
+    assert pg.stable_dt() < dt0 and pg.stable_dt() == Simulation(pg.sim.scene).solver.stable_dt(
+        scene.time.cfl, scene.time.wave_cfl, scene.time.max_dt)
+    pg.sim.advance_frame()
+    assert pg.sim.frame == 1 and np.isfinite(solver.v.to_numpy()).all()
+    pg.set_value("gravity[1]", 0.0)
+    pg.apply_pending()
+    assert pg.sim.solver is not solver and pg.sim.scene.gravity[1] == 0.0

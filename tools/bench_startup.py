@@ -71,14 +71,14 @@ def variant(scene, k):
     scaled by 1 / (1 + 0.05 k); the caller removes it."""
     from dataclasses import replace
 
-    from taichi_apic.cli import _RUN_TIME_MATERIAL
+    from taichi_apic.constants import RUN_TIME_MATERIAL
     from taichi_apic.scene.loader import load_scene, scene_to_toml
     f = 1.0 / (1.0 + 0.05 * k)
 
     def scaled(v):
         return v if v in (0.0, 1.0) else v * f
     sc = load_scene(os.path.join(ROOT, scene))
-    mats = tuple(replace(m, **{n: scaled(float(getattr(m, n))) for n in _RUN_TIME_MATERIAL}) for m in sc.materials)
+    mats = tuple(replace(m, **{n: scaled(float(getattr(m, n))) for n in RUN_TIME_MATERIAL}) for m in sc.materials)
     sc = replace(sc, materials=mats, gravity=tuple(scaled(float(g)) for g in sc.gravity))
     path = os.path.join(ROOT, os.path.dirname(scene), f".bench_numbers_{os.getpid()}_{k}_{os.path.basename(scene)}")
     with open(path, "w") as fh:

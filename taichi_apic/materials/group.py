@@ -24,7 +24,7 @@ def code_signature(model):
     """What of ``model`` reaches the compiled code other than its table slots."""
     sig = [type(model)]
     for name, v in sorted(vars(model).items()):
-        if isinstance(v, (Constant, ti.Field)) or name == "_event_fields":
+        if isinstance(v, (Constant, ti.Field)) or name in ("events", "_event_fields"):
             continue
         sig.append((name, compiled_part(v) if isinstance(v, float) else v))
     return sig
@@ -33,6 +33,12 @@ def code_signature(model):
 def constants_of(model):
     """The model's table slots, in the order its constructor added them."""
     return sorted((v for v in vars(model).values() if isinstance(v, Constant)), key=lambda c: c.index)
+
+
+def counters(consts, n):
+    """A model's ``n`` event counters (an i32 field); none for a table that only collects the
+    model's numbers (``constants.Constants(numbers_only=True)``, ``Solver.renumber``)."""
+    return None if consts.numbers_only else ti.field(ti.i32, n)
 
 
 class CountsEvents:

@@ -40,7 +40,7 @@ import math
 import taichi as ti
 
 from taichi_apic.constants import compiled_in
-from taichi_apic.materials.group import CountsEvents
+from taichi_apic.materials.group import CountsEvents, counters
 from taichi_apic.materials.hencky import SIGMA_FLOOR, HenckyElastic, principal_strain, rebuild
 
 
@@ -78,7 +78,7 @@ class Sand(HenckyElastic, CountsEvents):
         self.cohesion = c.add(spec.cohesion)
         self.cone = c.add((dim * lam + 2.0 * mu) / (2.0 * mu) * self.alpha)   # the return's k
         self.volume_correction = bool(spec.volume_correction)
-        self.events = ti.field(ti.i32, 1)       # [degenerate] (see the module docstring)
+        self.events = counters(c, 1)       # [degenerate] (see the module docstring)
 
     @ti.func
     def plasticity(self, F, Jp, dt, row=0):

@@ -21,7 +21,7 @@ import taichi as ti
 
 from taichi_apic.constants import compiled_in
 from taichi_apic.materials.elastic import corotated_energy, corotated_tau
-from taichi_apic.materials.group import CountsEvents
+from taichi_apic.materials.group import CountsEvents, counters
 
 HARDENING_EXP_CAP = 20.0      # h <= e^20: tau stays finite
 
@@ -41,7 +41,7 @@ class Snow(CountsEvents):
         self.xi = c.add(spec.hardening)
         self.lo = c.add(1.0 - float(spec.theta_c))
         self.hi = c.add(1.0 + float(spec.theta_s))
-        self.events = ti.field(ti.i32, 2)       # [inverted, hardening capped] (see module docstring)
+        self.events = counters(c, 2)       # [inverted, hardening capped] (see module docstring)
 
     @ti.func
     def hardening(self, Jp, row=0):

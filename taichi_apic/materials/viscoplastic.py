@@ -48,7 +48,7 @@ import math
 import taichi as ti
 
 from taichi_apic.constants import compiled_in
-from taichi_apic.materials.group import CountsEvents
+from taichi_apic.materials.group import CountsEvents, counters
 from taichi_apic.materials.hencky import SIGMA_FLOOR, HenckyElastic, principal_strain, rebuild
 
 NEWTON_ITERS = 60
@@ -75,7 +75,7 @@ class Viscoplastic(HenckyElastic, CountsEvents):
         self.sqrt2_mu, self.two_mu = c.add(SQRT2 * mu), c.add(2.0 * mu)
         self.sqrt2_tau_y = c.add(SQRT2 * float(spec.yield_stress))
         self.sqrt2_eta, self.n_c = c.add(SQRT2 * self.eta), c.add(self.n)
-        self.events = ti.field(ti.i32, 2)       # [degenerate, not converged]
+        self.events = counters(c, 2)       # [degenerate, not converged]
         f64 = real == ti.f64
         self.tiny = 1e-300 if f64 else 1e-30     # keeps g^n / g finite at g = 0
         self.ulp = 2.2e-16 if f64 else 1.2e-7

@@ -28,6 +28,9 @@ and provides
 ``load(seeded)``        back to a seeded state; ``copy_state_from(other)`` takes another
                         solver's particles (the playground's scheme switch)
 ``notices()``           one-line messages for the user after a frame (e.g. capacity full)
+``renumber(plan)``      take another plan's run-time numbers (gravity here; a solver adds its
+                        own through ``renumbered_materials``) into the built kernels' table, or
+                        ``ValueError`` with nothing changed (``Simulation.update``)
 ``pull(dt, c, strength, radius)``  the playground's pull: grid velocities near c accelerate
                         toward it (a damped spring), between the grid update and G2P
 
@@ -82,6 +85,36 @@ class Solver:
         from taichi_apic.constants import Constants
         self.consts = Constants(self.real)
         self.g_consts = tuple(self.consts.add(g) if g != 0.0 else None for g in self.gravity)
+
+    def renumber(self, plan):
+        """Take ``plan``'s run-time numbers (gravity; the MPM solver's materials) into the table
+        the built kernels read: nothing is compiled and the particles stay as they are.  Raises
+        ``ValueError``, having changed nothing, where a number would change the compiled code (a
+        gravity component to or from zero, a material's compiled choices) or was spent on the
+        state (a density, which seeded the particles' masses): build a new solver for those."""
+        values = self.renumbered(plan)
+        self.consts.update(values)
+        self.plan = plan
+        self.gravity = tuple(float(g) for g in plan.gravity)
+
+    def renumbered(self, plan) -> dict:
+        """The table's slots ``renumber`` writes ({index: value}); ValueError if it may not."""
+        g = tuple(float(v) for v in plan.gravity)
+        if any((a == 0.0) != (b == 0.0) for a, b in zip(g, self.gravity)):
+            raise ValueError(f"gravity: {list(self.gravity)} -> {list(g)} sets a component to or from zero, "
+                             f"which the step compiles in; build a new solver")
+        out = {c.index: v for c, v in zip(self.g_consts, g) if c is not None}
+        out.update(self.renumbered_materials(plan))
+        return out
+
+    def renumbered_materials(self, plan) -> dict:
+        """The materials' slots for ``renumber`` (a solver whose materials' numbers it cannot
+        take in place refuses any change: this one)."""
+        for k in plan.used:
+            if plan.materials[k] != self.plan.materials[k]:
+                raise ValueError(f"materials.{plan.materials[k].name}: the {self.kind} solver takes its "
+                                 f"materials' numbers only when built; build a new solver")
+        return {}
 
     @ti.func
     def gravity_vector(self, dtype: ti.template()):

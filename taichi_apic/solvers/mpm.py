@@ -96,14 +96,11 @@ class MPMSolver(Solver):
         self.uses_F = any(m.uses_F for m in self.models.values())
         self.uses_J = any(m.uses_J for m in self.models.values())
         self.plastic = any(m.plastic for m in self.models.values())
-        self.max_wave_speed = max(mats[k].wave_speed for k in used)
         # viscous water reads the velocity gradient; RPIC stores only C's skew part, so the
         # full grad v is kept apart for the stress (nothing extra for any other scene)
         self.keep_grad_v = (plan.scheme == "rpic"
                             and any(m.uses_velocity_gradient for m in self.models.values()))
-        # explicit viscosity: kinematic nu = eta / rho of the most diffusive viscous material
-        self.nu_max = max((float(mats[k].viscosity) / self.rho[k] for k in used
-                           if self.models[k].uses_velocity_gradient), default=0.0)
+        self.time_step_bounds(mats)
 
         # -- particle state ---------------------------------------------------
         self.own_state(ParticleState(dim, real, particle_capacity(plan, len(seeded.x)), F=self.uses_F,
@@ -133,10 +130,7 @@ class MPMSolver(Solver):
         self.vmax2 = ti.field(real, ())           # max |v_p|^2 after the last G2P
         self.hmax = ti.field(real, ())            # largest snow hardening factor (plastic scenes)
         self.hmax[None] = 1.0
-        # P-wave speed per material; snow's grows with sqrt(h) as it hardens (sand and
-        # viscoplastic paste do not harden: their return mappings only lower the stress)
-        self.wave_speeds = [(mats[k].wave_speed, hasattr(self.models[k], "hardening")) for k in used]
-        self.hardens = any(h for _c, h in self.wave_speeds)
+        self.hardens = any(hasattr(m, "hardening") for m in self.models.values())
         # keep particles where the stencil stays on the grid: nodes floor(X - shift) ..
         # floor(X - shift) + order must lie in [0, cells].  Quadratic: X in [0.5, cells - 0.5)
         # is enough, [1, cells - 1] leaves half a cell; cubic needs X in [1, cells - 1), so it
@@ -180,6 +174,39 @@ class MPMSolver(Solver):
         self.load(seeded)
 
     # ------------------------------------------------------------------ set-up
+    def time_step_bounds(self, mats):
+        """What ``stable_dt`` reads of the materials: the P-wave speed of each (snow's grows with
+        sqrt(h) as it hardens; sand and viscoplastic paste do not harden, their return mappings
+        only lower the stress) and the explicit viscosity's kinematic nu = eta / rho of the
+        most diffusive viscous material."""
+        used = self.mat_ids
+        self.max_wave_speed = max(mats[k].wave_speed for k in used)
+        self.wave_speeds = [(mats[k].wave_speed, hasattr(self.models[k], "hardening")) for k in used]
+        self.nu_max = max((float(mats[k].viscosity) / self.rho[k] for k in used
+                           if self.models[k].uses_velocity_gradient), default=0.0)
+
+    def renumbered_materials(self, plan) -> dict:
+        """Each material's numbers in place: the model built anew into a table that only collects
+        its numbers, the same compiled code required (``materials.group.code_signature``)."""
+        from taichi_apic.constants import Constants
+        from taichi_apic.materials.group import code_signature, constants_of
+        out = {}
+        for k in self.mat_ids:
+            new = plan.materials[k]
+            if float(new.density) != self.rho[k]:
+                raise ValueError(f"materials.{new.name}.density: {self.rho[k]:g} -> {float(new.density):g}; the "
+                                 f"particles' masses were seeded from it; build a new solver")
+            model = materials_mod.build(new, self.dim, self.real, Constants(self.real, numbers_only=True))
+            if code_signature(model) != code_signature(self.models[k]):
+                raise ValueError(f"materials.{new.name}: the new numbers change the compiled code "
+                                 f"(a model, a zero viscosity, n = 1, ...); build a new solver")
+            out.update({c.index: float(n) for c, n in zip(constants_of(self.models[k]), constants_of(model))})
+        return out
+
+    def renumber(self, plan):
+        super().renumber(plan)
+        self.time_step_bounds(plan.materials)
+
     def load(self, s):
         """Seeded particles in (x clamped where G2P keeps particles, so the first P2G's stencil
         stays on the grid: a particle at x = 0 would write node -1), undeformed."""
