@@ -218,6 +218,45 @@ def test_small_steps_run_their_loops_serially_on_two_threads_and_large_ones_on_t
     assert runtime.serial_loops(10) is False and runtime.serial_loops(10, "serial") is False
 
 
+SERIAL_STEPS = """
+import sys
+from dataclasses import replace
+sys.path.insert(0, ROOT)
+from taichi_apic import runtime
+runtime.init("cpu", "f32")
+from taichi_apic.scene.loader import apply_overrides, load_scene
+from taichi_apic.simulation import Simulation
+def scene(name, **kw):
+    return apply_overrides(load_scene(ROOT + "/scenes/" + name), grid=16, **kw)
+gate = scene("dam_break_gate_2d.toml")         # a moving collider, viscous water
+gate = replace(gate, materials=tuple(replace(m, viscosity=1e-3) for m in gate.materials))
+jelly = scene("jelly_drop_2d.toml")
+runs = [(gate, "binned"), (jelly, "atomic"), (replace(jelly, domain=replace(jelly.domain, boundary="separate")), "atomic")]
+for sc, p2g in runs:
+    sim = Simulation(sc, p2g_mode=p2g, loops="serial")
+    assert sim.solver.serial and (sc.solver == "fluid" or not sim.solver.binned)
+    for _ in range(3):
+        sim.substep(1e-4)
+print("stepped", len(runs))
+"""
+
+
+def test_a_serial_step_compiles_every_loop_serial(tmp_path):
+    """A small step runs its loops on the launching thread (``ti.loop_config(serialize=True)``);
+    Taichi ignores that on a loop over a field's own structure (a struct-for: it warns and runs
+    it on the pool, a thread hand-off each).  Compiling the serial fluid step (moving collider,
+    viscosity) and the serial MPM step on its atomic path (mirrored slip walls and the plain
+    update), in a fresh process on an empty cache, draws no such warning."""
+    import subprocess
+    import sys
+    env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(tmp_path / "cache"))
+    p = subprocess.run([sys.executable, "-c", f"ROOT = {ROOT!r}" + SERIAL_STEPS], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0 and "stepped 3" in p.stdout, (p.stdout + p.stderr)[-2000:]
+    assert "does not have effect on the struct for" not in p.stdout + p.stderr, \
+        [ln for ln in (p.stdout + p.stderr).splitlines() if "struct for" in ln][:3]
+
+
 def test_a_rendered_frame_is_one_kernel_and_a_diagnostics_row_one_more():
     """Each kernel costs its own compile on a cold start: a rendered particle frame (load,
     clear, splat, compose, the image out) is the one kernel ``_draw`` in 2D and 3D, and a

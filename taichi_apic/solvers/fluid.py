@@ -476,8 +476,8 @@ class FluidSolver(Solver):
         too, with the mover's condition; a static solid under a mover keeps its own (a sticky
         wall band stays sticky, its faces at rest)."""
         if ti.static(self.moving):
-            ti.loop_config(serialize=self.serial)
-            for I in ti.grouped(self.solid_type):
+            ti.loop_config(serialize=self.serial)        # (a range-for: a struct-for ignores serialize)
+            for I in ti.grouped(ti.ndrange(*self.solid_type.shape)):
                 t = self.static_type[I]
                 k = -1
                 xc = (I.cast(self.real) + self.real(0.5)) * self.real(self.dx)
@@ -490,7 +490,7 @@ class FluidSolver(Solver):
                 self.solid_type[I] = t
                 self.solid_id[I] = k
         ti.loop_config(serialize=self.serial)
-        for I in ti.grouped(self.cell_type):
+        for I in ti.grouped(ti.ndrange(*self.cell_type.shape)):
             t = self.static_type[I]
             if ti.static(self.moving):
                 t = self.solid_type[I]
@@ -537,7 +537,7 @@ class FluidSolver(Solver):
         """m_f = 0, (m u)_f = 0 (and FLIP's u_old) on every face."""
         for f in ti.static(self.chan):
             ti.loop_config(serialize=self.serial)
-            for I in ti.grouped(f.m):
+            for I in ti.grouped(ti.ndrange(*f.m.shape)):
                 f.m[I] = 0
                 f.v[I] = 0
                 if ti.static(self.flip):
@@ -617,12 +617,12 @@ class FluidSolver(Solver):
         k = dt * self.nu_c.get()
         for f in ti.static(self.chan):
             ti.loop_config(serialize=self.serial)
-            for I in ti.grouped(f.m):
+            for I in ti.grouped(ti.ndrange(*f.m.shape)):
                 f.tmp[I] = f.v[I]
         for f in ti.static(self.chan):
             a = ti.static(f.a)
             ti.loop_config(serialize=self.serial)
-            for I in ti.grouped(f.m):
+            for I in ti.grouped(ti.ndrange(*f.m.shape)):
                 if f.m[I] > 0 and self.static_at(I - self.unit(a)) == AIR and self.static_at(I) == AIR:
                     s = ti.cast(0.0, self.real)
                     ui = f.tmp[I]

@@ -368,8 +368,8 @@ class MPMSolver(Solver):
                     self.update_lines(lines * t // T, lines * (t + 1) // T, dt)
         else:
             g = self.gravity_vector(self.real)      # read once, not at every node
-            ti.loop_config(serialize=self.serial)
-            for I in ti.grouped(self.grid.m):
+            ti.loop_config(serialize=self.serial)        # (a range-for: a struct-for ignores serialize)
+            for I in ti.grouped(ti.ndrange(*self.grid.m.shape)):
                 self.update_node(I, dt, g)
 
     @ti.func
@@ -480,7 +480,7 @@ class MPMSolver(Solver):
         are unchanged: the interior conserves momentum as before."""
         g = self.gravity_vector(self.real)
         ti.loop_config(serialize=self.serial)
-        for I in ti.grouped(self.grid.m):
+        for I in ti.grouped(ti.ndrange(*self.grid.m.shape)):
             mi = self.grid.m[I]
             vi = ti.Vector.zero(self.real, self.dim)
             if mi > 0:
@@ -492,7 +492,7 @@ class MPMSolver(Solver):
             self.fold(d, 0, self.wall)
             self.fold(d, self.cells[d] - 2 * self.wall, self.cells[d] - self.wall)
         ti.loop_config(serialize=self.serial)
-        for I in ti.grouped(self.grid.m):
+        for I in ti.grouped(ti.ndrange(*self.grid.m.shape)):
             mi = self.grid.m[I]
             vi = self.grid.v[I]
             dvi = ti.Vector.zero(self.real, self.dim)
