@@ -347,7 +347,6 @@ class Guard:
         # other plastic models what their return mapping could not hold
         self.snow, self.plastic = self.split_events(sim)
         sc = sim.scene
-        self.g = tuple(float(c) for c in sc.gravity)
         self.size = tuple(float(c) for c in sc.domain.size)
         self.dx = float(sc.domain.dx)
         self.fps = float(sc.time.fps)
@@ -362,6 +361,11 @@ class Guard:
         self.Jw = [math.inf, -math.inf]
         self.last = {}
         self.good_speed = 0.0           # max |v| of the last frame that passed
+
+    @property
+    def g(self):
+        """The live scene's gravity (the playground's sliders change it on the built solver)."""
+        return tuple(float(c) for c in self.sim.scene.gravity)
 
     # -- energy bookkeeping -------------------------------------------------
     @staticmethod

@@ -28,7 +28,7 @@ from __future__ import annotations
 import importlib
 import math
 import time as _time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, is_dataclass, replace
 from typing import Optional
 
 import taichi as ti
@@ -121,16 +121,18 @@ class Simulation:
 
     def retime(self, scene):
         """Take ``scene``'s time settings (fps, frames, dt, CFL numbers), pressure tolerance
-        and solver kind, and its FLIP fraction (read at run time, ``constants.py``; with flip and
-        apic_flip a change to or from 0 or 1, which are compiled in, raises ``ValueError``; the
-        other schemes never read it): what may change without rebuilding the solver.  Other
+        and solver kind, and its FLIP fraction and ASFLIP's beta (read at run time,
+        ``constants.py``; with flip and apic_flip a change of the fraction to or from 0 or 1, or
+        of beta to or from 0, which are compiled in, raises ``ValueError``; the other schemes
+        never read them): what may change without rebuilding the solver.  Other
         differences of ``scene`` (gravity, materials) do not reach the solver: ``update`` takes
         those too."""
         alpha = float(scene.transfer.flip_alpha)
-        if alpha != self.plan.flip_alpha:
-            if self.plan.scheme in ("flip", "apic_flip"):       # the others never read it
-                self.solver.transfer.set_flip_alpha(alpha)
-            self.plan.flip_alpha = alpha
+        beta = float(scene.transfer.position_beta)
+        if (alpha, beta) != (self.plan.flip_alpha, self.plan.position_beta):
+            if self.plan.scheme in ("flip", "apic_flip"):       # the others never read them
+                self.solver.transfer.set_blend(alpha, beta)
+            self.plan.flip_alpha, self.plan.position_beta = alpha, beta
         self.scene = scene
         self.frame_dt = 1.0 / scene.time.fps
         if scene.solver == "fluid":
@@ -141,24 +143,23 @@ class Simulation:
 
     def update(self, scene):
         """Take every run-time number of ``scene`` on the built solver, keeping the particles and
-        the clock, and compiling nothing: the time settings, pressure settings and FLIP fraction
-        (``retime``), gravity and the materials' numbers (``Solver.renumber``, ``constants.py``).
-        Raises ``ValueError``, having changed nothing, where ``scene`` differs in anything else,
-        in what a number compiles (a zero gravity component or viscosity, the FLIP blend's ends),
-        or in a material's density (the particles' masses were seeded from it): ``rebuild``."""
-        from dataclasses import fields
+        the clock, and compiling nothing: the time settings, the projection's kind and
+        tolerance, the FLIP fraction and ASFLIP's beta (``retime``), gravity and the materials'
+        numbers (``Solver.renumber``, ``constants.py``).  Raises ``ValueError`` naming the key,
+        having changed nothing, where ``scene`` differs in anything else (the projection's
+        iteration caps and volume correction are built into the solver), in what a number
+        compiles (a zero gravity component or viscosity, the FLIP blend's ends, beta = 0), or in
+        a material's density (the particles' masses were seeded from it): ``rebuild`` for those."""
         from dataclasses import replace as with_
 
         from taichi_apic.constants import compiled_scene
-        new, old = (with_(compiled_scene(sc), time=None, pressure=None) for sc in (scene, self.scene))
-        for f in fields(new):
-            a, b = getattr(new, f.name), getattr(old, f.name)
-            if a != b:
-                what = f.name
-                if f.name == "materials" and len(a) == len(b):
-                    what = next(f"materials.{m.name}" for m, n in zip(a, b) if m != n)
-                raise ValueError(f"{what}: the change reaches what the kernels compile (a model, a zero, "
-                                 f"the FLIP blend's ends, a size, a body, ...); build a new solver")
+        def code(sc):           # retime takes the time section and the projection's kind and tolerance
+            return with_(compiled_scene(sc), time=None, pressure=with_(sc.pressure, kind=None, tol=None))
+        what = _first_difference(code(scene), code(self.scene), "")
+        if what is not None:
+            raise ValueError(f"{what}: the change reaches what the kernels compile (a model, a zero, "
+                             f"the FLIP blend's ends, a size, a body, ...) or what the solver fixed when "
+                             f"it was built; build a new solver")
         plan = self._plan(scene)
         self.solver.renumber(plan)
         self.retime(scene)
@@ -316,6 +317,25 @@ class Simulation:
 
     def particles(self):
         return self.solver.particle_arrays()
+
+
+def _first_difference(a, b, path):
+    """The key path of the first field where dataclasses ``a`` and ``b`` differ (materials by
+    name), or None."""
+    if a == b:
+        return None
+    if is_dataclass(a) and type(a) is type(b):
+        for f in fields(a):
+            sub = _first_difference(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}" if path else f.name)
+            if sub is not None:
+                return sub
+    if isinstance(a, tuple) and isinstance(b, tuple) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b)):
+            name = getattr(x, "name", None) if getattr(x, "name", None) == getattr(y, "name", None) else None
+            sub = _first_difference(x, y, f"{path}.{name}" if name else f"{path}[{i}]")
+            if sub is not None:
+                return sub
+    return path
 
 
 def default_p2g_mode() -> str:

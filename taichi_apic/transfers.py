@@ -147,17 +147,22 @@ class Transfer:
         self.D_inv = stencil.D_inv_scale * self.inv_dx ** 2 if stencil.has_constant_D else 0.0
         self.D = 1.0 / self.D_inv if stencil.has_constant_D else 0.0
 
-    def set_flip_alpha(self, alpha):
-        """Another FLIP fraction for the kernels already built (the solver's table holds it).  The
-        blend's ends are compiled in: a fraction of 0 or 1, or a change away from one, needs a
-        new solver (``ValueError``)."""
-        a = float(alpha)
+    def set_blend(self, alpha, beta):
+        """Another FLIP fraction and ASFLIP position beta for the kernels already built (the
+        solver's table holds them).  What is compiled in needs a new solver (``ValueError``,
+        nothing written): the blend's ends (a fraction of 0 or 1, or a change away from one)
+        and beta = 0 (no position correction; any scheme but apic_flip has none)."""
+        a, b = float(alpha), float(beta)
         if compiled_part(a) != compiled_part(self.flip_alpha):
             raise ValueError(f"transfer.flip_alpha: {self.flip_alpha:g} -> {a:g} changes the compiled blend "
                              f"(0 and 1 are compiled in); build a new solver")
-        self.alpha_c.set(a)
-        self.one_minus_alpha_c.set(1.0 - a)
-        self.flip_alpha = a
+        if b != self.beta and (not self.aflip or (b == 0.0) != (self.beta == 0.0)):
+            raise ValueError(f"transfer.position_beta: {self.beta:g} -> {b:g} changes the compiled step "
+                             f"(beta = 0, and any scheme but apic_flip, has no position correction); "
+                             f"build a new solver")
+        c = self.alpha_c.table
+        c.update({self.alpha_c.index: a, self.one_minus_alpha_c.index: 1.0 - a, self.beta_c.index: b})
+        self.flip_alpha, self.beta = a, b
 
     # -- helpers -----------------------------------------------------------
 

@@ -1,6 +1,8 @@
 """Run-time scene numbers (``constants.py``): a kernel reads each one as the compiled-in
 literal would give it, rounded to the solver's precision, in both precisions and both
 modes (table read at run time, numbers compiled in); the table's size is fixed once placed."""
+import re
+
 import numpy as np
 import pytest
 import taichi as ti
@@ -166,10 +168,10 @@ def test_an_update_that_changes_compiled_code_or_the_seeded_masses_is_refused_an
                                              for i, m in enumerate(base.materials)))
     sim = Simulation(base)
     table = sim.solver.consts.field.to_numpy()
-    for bad, what in ((replace(base, gravity=(0.0, 0.0)), "gravity"),
-                      (with_water(viscosity=0.5), "materials.water"),
+    for bad, what in ((replace(base, gravity=(0.0, 0.0)), "gravity[1]"),
+                      (with_water(viscosity=0.5), "materials.water.viscosity"),
                       (with_water(density=900.0), "materials.water.density")):
-        with pytest.raises(ValueError, match=what.replace(".", r"\.") + ":"):
+        with pytest.raises(ValueError, match=re.escape(what) + ":"):
             sim.update(bad)
         assert sim.scene is base and np.array_equal(sim.solver.consts.field.to_numpy(), table)
     fluid = apply_overrides(load_scene(os.path.join(root, "scenes", "dam_break_2d.toml")), grid=16)
@@ -181,3 +183,44 @@ def test_an_update_that_changes_compiled_code_or_the_seeded_masses_is_refused_an
     assert np.array_equal(fsim.solver.consts.field.to_numpy(), ftable)
     fsim.update(replace(fluid, gravity=(0.0, -3.0)))         # gravity it takes
     assert fsim.solver.consts.field.to_numpy()[fsim.solver.g_consts[1].index] == -3.0
+
+
+def test_update_takes_asflips_beta_and_the_fluids_gravity_and_refuses_what_retime_cannot_honour():
+    """ASFLIP's beta is read at run time: another beta reaches the table (beta to 0, compiled
+    out, is refused).  The fluid takes gravity, and its stable dt follows it (the free-fall bound
+    sqrt(5 dx |g|)).  The projection's kind and tolerance are retimed; its iteration caps and
+    volume correction are built into the solver and refused.  The solver's own gravity check
+    refuses a component to zero even when called without ``Simulation.update``."""
+    import math
+    import os
+    from dataclasses import replace
+
+    from taichi_apic.scene.loader import apply_overrides, load_scene
+    from taichi_apic.simulation import Simulation
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    disk = apply_overrides(load_scene(os.path.join(root, "scenes", "rotating_disk_2d.toml")), grid=16,
+                           transfer="apic_flip", flip_alpha=0.9, position_beta=0.3)
+    sim = Simulation(disk)
+    t = sim.solver.transfer
+    sim.update(apply_overrides(disk, position_beta=0.6))
+    assert sim.solver.consts.field.to_numpy()[t.beta_c.index] == 0.6 and t.beta == 0.6
+    with pytest.raises(ValueError, match="position_beta"):
+        sim.update(apply_overrides(disk, position_beta=0.0))
+    assert sim.solver.consts.field.to_numpy()[t.beta_c.index] == 0.6
+
+    tank = apply_overrides(load_scene(os.path.join(root, "scenes", "dam_break_2d.toml")), grid=16)
+    fsim = Simulation(tank)
+    s = fsim.solver
+    dt0 = s.stable_dt(0.5, 0.5, 1.0)
+    assert dt0 == pytest.approx(0.5 * s.dx / math.sqrt(5 * s.dx * 9.81), rel=1e-12)   # at rest
+    fsim.update(replace(tank, gravity=(0.0, -2.0)))
+    assert s.stable_dt(0.5, 0.5, 1.0) == pytest.approx(0.5 * s.dx / math.sqrt(5 * s.dx * 2.0), rel=1e-12)
+    fsim.update(replace(tank, gravity=(0.0, -2.0), pressure=replace(tank.pressure, tol=1e-6)))
+    assert s.pressure.tol == 1e-6
+    for p, what in ((replace(tank.pressure, max_iters=7), "pressure.max_iters:"),
+                    (replace(tank.pressure, volume_correction=0.0), "pressure.volume_correction:")):
+        with pytest.raises(ValueError, match=re.escape(what)):
+            fsim.update(replace(tank, gravity=(0.0, -2.0), pressure=p))
+    with pytest.raises(ValueError, match="gravity:"):
+        s.renumber(fsim._plan(replace(tank, gravity=(0.0, 0.0))))
+    assert s.gravity == (0.0, -2.0)

@@ -101,18 +101,21 @@ def test_a_shared_branch_reads_each_particles_own_material(model):
 
 @pytest.mark.parametrize("model", ["snow", "sand", "viscoplastic"])
 def test_a_shared_return_mapping_counts_into_each_materials_own_counters(model):
-    """Inverted elements (det F < 0) of material b only: b's first counter holds every one of
-    them, a's counters stay zero (the run guard names the material from these)."""
+    """Inverted elements (det F < 0), 16 of material b's particles and 7 of a's: each material's
+    first counter holds its own count (the run guard names the material from these)."""
     a, b = PAIRS[model]
     pr = GroupProbe([a, b], 2)
     mat = (np.arange(N) % 3 == 0).astype(int)          # a third of the particles are b's
+    inverted = (mat == 1) | ((mat == 0) & (np.arange(N) % 5 == 1))
+    assert (int(inverted[mat == 0].sum()), int(inverted[mat == 1].sum())) == (7, 16)
     F = np.broadcast_to(np.eye(2), (N, 2, 2)).copy()
-    F[mat == 1] = np.diag([1.0, -0.5])
+    F[inverted] = np.diag([1.0, -0.5])
     for m in pr.models.values():
         m.events.fill(0)
     pr.eval(mat, F, np.zeros((N, 2, 2)))
-    assert not pr.models[0].events.to_numpy().any()
-    assert pr.models[1].events.to_numpy()[0] == int(mat.sum())
+    for k in (0, 1):
+        ev = pr.models[k].events.to_numpy()
+        assert ev[0] == int(inverted[mat == k].sum()) and not ev[1:].any(), (k, ev)
 
 
 def test_only_alike_code_shares_a_branch():

@@ -226,15 +226,19 @@ from taichi_apic import runtime
 runtime.init("cpu", "f32")
 from taichi_apic.scene.loader import apply_overrides, load_scene
 from taichi_apic.simulation import Simulation
-def scene(name, **kw):
-    return apply_overrides(load_scene(ROOT + "/scenes/" + name), grid=16, **kw)
+def scene(name, boundary=None):
+    sc = apply_overrides(load_scene(ROOT + "/scenes/" + name), grid=16)
+    return replace(sc, domain=replace(sc.domain, boundary=boundary)) if boundary else sc
 gate = scene("dam_break_gate_2d.toml")         # a moving collider, viscous water
 gate = replace(gate, materials=tuple(replace(m, viscosity=1e-3) for m in gate.materials))
-jelly = scene("jelly_drop_2d.toml")
-runs = [(gate, "binned"), (jelly, "atomic"), (replace(jelly, domain=replace(jelly.domain, boundary="separate")), "atomic")]
+jelly = scene("jelly_drop_2d.toml", boundary="separate")
+mud = scene("mpm_dam_break_2d.toml", boundary="slip")     # viscous MPM water: mirrored slip walls
+mud = replace(mud, materials=tuple(replace(m, viscosity=0.05) for m in mud.materials))
+runs = [(gate, "binned"), (jelly, "atomic"), (mud, "atomic")]
 for sc, p2g in runs:
     sim = Simulation(sc, p2g_mode=p2g, loops="serial")
     assert sim.solver.serial and (sc.solver == "fluid" or not sim.solver.binned)
+    assert sim.plan.mirror_walls == (sc is mud)
     for _ in range(3):
         sim.substep(1e-4)
 print("stepped", len(runs))
@@ -245,8 +249,8 @@ def test_a_serial_step_compiles_every_loop_serial(tmp_path):
     """A small step runs its loops on the launching thread (``ti.loop_config(serialize=True)``);
     Taichi ignores that on a loop over a field's own structure (a struct-for: it warns and runs
     it on the pool, a thread hand-off each).  Compiling the serial fluid step (moving collider,
-    viscosity) and the serial MPM step on its atomic path (mirrored slip walls and the plain
-    update), in a fresh process on an empty cache, draws no such warning."""
+    viscosity) and the serial MPM step on its atomic path (the plain update, and viscous water's
+    mirrored slip walls), in a fresh process on an empty cache, draws no such warning."""
     import subprocess
     import sys
     env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(tmp_path / "cache"))

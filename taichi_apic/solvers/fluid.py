@@ -174,7 +174,6 @@ class FluidSolver(Solver):
         self.chan = [FaceChannel(g, real, self.viscous) for g in self.layout.groups]
 
         # -- forces and boundaries ------------------------------------------------------
-        self.g_norm = math.sqrt(sum(g * g for g in self.gravity))
         self.colliders = build_colliders(plan, real)      # mesh/polygon ones: SDF node fields
         self.poses = collider_poses(self.colliders)       # moving ones' frames (None: all static)
         self.moving = self.poses is not None
@@ -1080,7 +1079,8 @@ class FluidSolver(Solver):
         take a step that lets it fall several cells.  Explicit viscosity needs
         dt <= dx^2 / (2 dim nu).  There is no wave speed (incompressible)."""
         dt = max_dt
-        u = self.max_speed() + math.sqrt(5.0 * self.dx * self.g_norm)
+        g_norm = math.sqrt(sum(g * g for g in self.gravity))        # the scene's, as renumber left it
+        u = self.max_speed() + math.sqrt(5.0 * self.dx * g_norm)
         u += self.solid_speed()         # a moving collider's surface: at most cfl cells a step
         if u > 0:
             dt = min(dt, cfl * self.dx / u)
