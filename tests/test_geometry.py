@@ -109,6 +109,42 @@ def test_block_shortcut_equals_the_pointwise_winding_number():
     assert np.array_equal(torus.inside(P, block=0.14), torus.inside(P))
 
 
+@pytest.mark.parametrize("name", ["torus.obj", "bowl.obj", "trefoil.obj"])
+def test_the_fast_winding_number_of_a_watertight_mesh_is_the_exact_integer(name):
+    """The shipped meshes are watertight, so their winding number is an integer off the surface
+    and ``winding_at`` takes the tree's dipole far field (``WindingTree``) rounded: on a lattice
+    over the mesh and at points 1e-4 of its size off the surface on either side, it equals the
+    exact sum rounded, and the tree alone is within ``FAST_WINDING_TRUST`` of that integer at
+    every point (no exact fallback needed).  With one triangle flipped the mesh is not
+    watertight, and ``winding_at`` is the exact (fractional) sum."""
+    V, F = G.read_mesh(os.path.join(ASSETS, name))
+    mesh = G.Shape("mesh", 3, V=V, E=F)
+    assert mesh.watertight
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    axes = [np.linspace(a - 0.05 * (b - a), b + 0.05 * (b - a), 21) + 1e-3 for a, b in zip(lo, hi)]
+    P = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    rng = np.random.default_rng(4)
+    f = rng.integers(0, len(F), 2000)
+    u = rng.random((2000, 2))
+    u[u.sum(axis=1) > 1] = 1 - u[u.sum(axis=1) > 1]
+    A, B, C = (V[F[f, k]] for k in range(3))
+    n = np.cross(B - A, C - A)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    on = A + u[:, :1] * (B - A) + u[:, 1:] * (C - A)
+    eps = 1e-4 * float(np.max(hi - lo))
+    P = np.concatenate([P, on + eps * n, on - eps * n])
+    exact = G.winding_number_3d(V, F, P)
+    assert np.abs(exact - np.round(exact)).max() < 1e-9            # integers: watertight
+    assert np.array_equal(mesh.winding_at(P), np.round(exact))
+    tree = G.WindingTree(V, F).winding(P)
+    assert np.abs(tree - np.round(exact)).max() < G.FAST_WINDING_TRUST
+    # each pair of points off one surface point straddles the surface: one inside, one outside
+    assert np.array_equal(np.abs(np.round(exact[-4000:-2000])) + np.abs(np.round(exact[-2000:])), np.ones(2000))
+    flipped = G.Shape("mesh", 3, V=V, E=np.concatenate([F[:1, ::-1], F[1:]]))
+    assert not flipped.watertight and flipped.boundary_edges == 0
+    np.testing.assert_array_equal(flipped.winding_at(P[:500]), G.winding_number_3d(V, flipped.E, P[:500]))
+
+
 def test_polygon_winding_number_is_exact_either_orientation():
     L = [[0, 0], [2, 0], [2, 1], [1, 1], [1, 2], [0, 2]]         # an L: area 3
     for verts in (L, L[::-1]):
