@@ -3,12 +3,10 @@ reads its own material's numbers and counts its own material's events, and the b
 shared only where the code is alike."""
 import numpy as np
 import pytest
-import taichi as ti
 
-from taichi_apic import materials
-from taichi_apic.constants import Constants
 from taichi_apic.scene import schema as S
 from taichi_apic.scene.schema import Material
+from tests.util import ModelProbe
 
 N = 48
 
@@ -30,45 +28,10 @@ PAIRS = {
 }
 
 
-@ti.data_oriented
-class GroupProbe:
-    """Stress, energy and return mapping of N particles of materials ``mat`` (indices into
-    ``specs``), through the kernels' branch over ``materials.build_groups``."""
-
-    def __init__(self, specs, dim, runtime=True):
-        self.dim = dim
-        self.consts = Constants(ti.f64, runtime=runtime)
-        self.models, self.groups = materials.build_groups(specs, list(range(len(specs))), dim, ti.f64,
-                                                          self.consts)
-        self.consts.place()
-        self.mat = ti.field(ti.i32, N)
-        self.F = ti.Matrix.field(dim, dim, ti.f64, N)
-        self.C = ti.Matrix.field(dim, dim, ti.f64, N)
-        self.tau = ti.Matrix.field(dim, dim, ti.f64, N)
-        self.psi = ti.field(ti.f64, N)
-        self.Fp = ti.Matrix.field(dim, dim, ti.f64, N)
-        self.Jp = ti.field(ti.f64, N)
-
-    @ti.kernel
-    def run(self):
-        for p in self.F:
-            F = self.F[p]
-            J = F.determinant()
-            m = self.mat[p]
-            Jp = ti.f64(1.0)
-            for g in ti.static(self.groups):
-                if g.holds(m):
-                    row = g.row(m)
-                    self.tau[p] = g.model.kirchhoff(F, J, Jp, self.C[p], row)
-                    self.psi[p] = g.model.energy(F, J, Jp, row)
-                    self.Fp[p], self.Jp[p] = g.model.plasticity(F, Jp, 1e-3, row)
-
-    def eval(self, mat, F, C):
-        self.mat.from_numpy(mat.astype(np.int32))
-        self.F.from_numpy(F)
-        self.C.from_numpy(C)
-        self.run()
-        return self.tau.to_numpy(), self.psi.to_numpy(), self.Fp.to_numpy(), self.Jp.to_numpy()
+def GroupProbe(specs, dim, runtime=True):
+    """N particles of ``specs``' materials through the kernels' branch over their groups, the
+    numbers read from a table (``runtime``) as a solver reads them."""
+    return ModelProbe(specs, dim, N, runtime=runtime)
 
 
 def strained(dim, rng):
@@ -91,8 +54,8 @@ def test_a_shared_branch_reads_each_particles_own_material(model):
     rng = np.random.default_rng(3)
     F, C = strained(dim, rng)
     mat = np.arange(N) % 2
-    got = both.eval(mat, F, C)
-    alone = [GroupProbe([spec], dim).eval(np.zeros(N), F, C) for spec in (a, b)]
+    got = both.eval(F, C=C, mat=mat)
+    alone = [GroupProbe([spec], dim).eval(F, C=C) for spec in (a, b)]
     for k in (0, 1):
         for g, w in zip(got, alone[k]):
             assert np.array_equal(g[mat == k], w[mat == k])
@@ -112,7 +75,7 @@ def test_a_shared_return_mapping_counts_into_each_materials_own_counters(model):
     F[inverted] = np.diag([1.0, -0.5])
     for m in pr.models.values():
         m.events.fill(0)
-    pr.eval(mat, F, np.zeros((N, 2, 2)))
+    pr.eval(F, mat=mat)
     for k in (0, 1):
         ev = pr.models[k].events.to_numpy()
         assert ev[0] == int(inverted[mat == k].sum()) and not ev[1:].any(), (k, ev)

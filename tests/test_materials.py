@@ -5,39 +5,15 @@ import numpy as np
 import pytest
 import taichi as ti
 
-from taichi_apic import materials
 from taichi_apic.scene.schema import Material
+from tests.util import ModelProbe
 
 N = 64
 
 
-@ti.data_oriented
-class MaterialProbe:
-    def __init__(self, spec, dim):
-        self.model = materials.build(spec, dim, ti.f64)
-        self.dim = dim
-        self.F = ti.Matrix.field(dim, dim, ti.f64, N)
-        self.Jp = ti.field(ti.f64, N)
-        self.tau = ti.Matrix.field(dim, dim, ti.f64, N)
-        self.psi = ti.field(ti.f64, N)
-        self.Fp = ti.Matrix.field(dim, dim, ti.f64, N)
-        self.Jp_out = ti.field(ti.f64, N)
-
-    @ti.kernel
-    def run(self):
-        for p in self.F:
-            F = self.F[p]
-            J = F.determinant()
-            C = ti.Matrix.zero(ti.f64, self.dim, self.dim)
-            self.tau[p] = self.model.kirchhoff(F, J, self.Jp[p], C)
-            self.psi[p] = self.model.energy(F, J, self.Jp[p])
-            self.Fp[p], self.Jp_out[p] = self.model.plasticity(F, self.Jp[p], 1e-3)
-
-    def eval(self, F, Jp=None):
-        self.F.from_numpy(F)
-        self.Jp.from_numpy(np.ones(N) if Jp is None else Jp)
-        self.run()
-        return self.tau.to_numpy(), self.psi.to_numpy(), self.Fp.to_numpy(), self.Jp_out.to_numpy()
+def MaterialProbe(spec, dim):
+    """One material's hooks in a test's own kernel, its numbers compiled in."""
+    return ModelProbe([spec], dim, N)
 
 
 def rotations(dim, rng):
