@@ -388,6 +388,30 @@ class Shape:
             return point_triangle_distance(P, a, b, c)
         return point_segment_distance(P, self.V[self.E[e, 0]], self.V[self.E[e, 1]])
 
+    def surely_beyond(self, P: np.ndarray, e: np.ndarray, h: float) -> np.ndarray:
+        """Pairs (P[i], element e[i]) whose distance is at least ``h`` by two lower bounds: the
+        distance to the element's bounding ball (about its vertices' mean) and to its plane (a
+        triangle's; a segment's line in 2D)."""
+        bounds = self.__dict__.get("_bounds")
+        if bounds is None:
+            X = self.V[self.E]                              # (m, k, dim)
+            c = X.mean(axis=1)
+            R = np.sqrt(((X - c[:, None, :]) ** 2).sum(axis=2).max(axis=1))
+            if self.kind == "mesh":
+                n = np.cross(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0])
+            else:
+                t = X[:, 1] - X[:, 0]
+                n = np.stack([-t[:, 1], t[:, 0]], axis=1)
+            ln = np.sqrt((n * n).sum(axis=1))
+            n = n / np.where(ln > 0, ln, 1.0)[:, None]
+            bounds = (c, R, n, (n * X[:, 0]).sum(axis=1), ln > 0)
+            object.__setattr__(self, "_bounds", bounds)     # (a frozen dataclass: built once, kept)
+        c, R, n, d0, flat = bounds
+        q = P - c[e]
+        beyond = np.einsum("ij,ij->i", q, q) >= (R[e] + h) ** 2
+        beyond |= (np.abs(np.einsum("ij,ij->i", P, n[e]) - d0[e]) >= h) & flat[e]
+        return beyond
+
 
 def polygon_shape(vertices, scale=None, rotate=None, translate=None) -> Shape:
     V = place(np.asarray(vertices, np.float64), scale, rotate, translate)
@@ -658,6 +682,9 @@ def _signed_distance(shape: Shape, nodes, dx: float, band: int) -> np.ndarray:
         batch = elems[s:t]
         e, idx = _box_pairs(i0[batch], i1[batch])
         if len(e):
+            # a pair surely h or more apart leaves its node's h as it is: only the rest is measured
+            near = ~shape.surely_beyond(idx * dx, batch[e], h)
+            e, idx = e[near], idx[near]
             d = shape.distance_pairs(idx * dx, batch[e])
             np.minimum.at(dist, np.ravel_multi_index(idx.T, nodes), d)
         s = t

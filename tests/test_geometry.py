@@ -145,6 +145,30 @@ def test_the_fast_winding_number_of_a_watertight_mesh_is_the_exact_integer(name)
     np.testing.assert_array_equal(flipped.winding_at(P[:500]), G.winding_number_3d(V, flipped.E, P[:500]))
 
 
+@pytest.mark.parametrize("kind", ["mesh", "polygon"])
+def test_pairs_the_sdf_skips_are_never_nearer_than_the_band(kind):
+    """The collider SDF measures only pairs its two lower bounds (bounding ball, triangle plane)
+    do not put at ``h`` or beyond: for random points around a torus (or a star polygon) and
+    random elements, every skipped pair's exact distance is at least h, and the bounds skip a
+    fifth or more of the pairs of the elements' dilated bounding boxes."""
+    rng = np.random.default_rng(5)
+    if kind == "mesh":
+        V, F = G.read_mesh(os.path.join(ASSETS, "torus.obj"))
+        shape = G.Shape("mesh", 3, V=V, E=F)
+    else:
+        t = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+        r = np.where(np.arange(40) % 2 == 0, 1.0, 0.45)
+        shape = G.polygon_shape(np.stack([r * np.cos(t), r * np.sin(t)], 1))
+    e = rng.integers(0, len(shape.E), 60000)
+    lo, hi = shape._element_boxes()
+    h = 0.1
+    P = rng.uniform(lo[e] - h, hi[e] + h)                 # the dilated boxes' points, as the SDF visits
+    skip = shape.surely_beyond(P, e, h)
+    d = shape.distance_pairs(P, e)
+    assert (d[skip] >= h * (1 - 1e-12)).all()
+    assert 0.2 < skip.mean() < 1.0 and (d[~skip] < h).any()
+
+
 def test_polygon_winding_number_is_exact_either_orientation():
     L = [[0, 0], [2, 0], [2, 1], [1, 1], [1, 2], [0, 2]]         # an L: area 3
     for verts in (L, L[::-1]):
