@@ -156,3 +156,28 @@ def test_material_and_gravity_sliders_apply_to_the_built_solver():
     pg.set_value("gravity[1]", 0.0)
     pg.apply_pending()
     assert pg.sim.solver is not solver and pg.sim.scene.gravity[1] == 0.0
+
+
+def test_reset_and_rebuild_carry_the_snow_hardening_the_next_dt_reads():
+    """The MPM dt follows snow's hardening (the largest h = exp(xi (1 - J_p)) of the last step).
+    A reset goes back to undeformed snow (h = 1: its first frame equals a fresh build's, array
+    for array); a rebuild keeps the particles, so it keeps their hardening too and the next dt
+    is the old solver's, not the unhardened snow's longer one."""
+    from dataclasses import replace
+    scene = apply_overrides(load_scene(os.path.join(ROOT, "scenes", "snowball_2d.toml")), grid=24)
+    sim = Simulation(scene)
+    sim.advance_frame()
+    sim.solver.hmax[None] = 9.0                 # as after a hard impact
+    old_dt = sim.solver.stable_dt(scene.time.cfl, scene.time.wave_cfl, scene.time.max_dt)
+    sim.rebuild(replace(scene, transfer=replace(scene.transfer, scheme="pic")))
+    assert sim.solver.hmax[None] == 9.0
+    assert sim.solver.stable_dt(scene.time.cfl, scene.time.wave_cfl, scene.time.max_dt) == old_dt
+    sim.rebuild(scene)
+    sim.reset()
+    assert sim.solver.hmax[None] == 1.0
+    sim.advance_frame()
+    fresh = Simulation(scene)
+    fresh.advance_frame()
+    assert sim.last_substeps == fresh.last_substeps
+    for k, f in fresh.solver.state.fields().items():
+        assert np.array_equal(sim.solver.state.fields()[k].to_numpy(), f.to_numpy()), k

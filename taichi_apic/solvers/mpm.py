@@ -213,7 +213,15 @@ class MPMSolver(Solver):
         self.state.load(s, self.x_lo, self.x_hi)
         if self.sources is not None:
             self.sources.reset()
+        self.hmax[None] = 1.0                 # undeformed: no snow hardened yet (the first dt reads it)
         self.after_load()
+
+    def copy_state_from(self, other):
+        """Another solver's particles, and the hardening its next dt would have read (a new
+        solver's 1 would let hardened snow take an elastic-wave step too long for it)."""
+        super().copy_state_from(other)
+        if isinstance(other, MPMSolver):
+            self.hmax[None] = other.hmax[None]
 
     @ti.func
     def whole_box(self):
