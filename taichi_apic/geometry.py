@@ -306,6 +306,13 @@ class Shape:
         rev = np.sort(d[:, 1].astype(np.int64) * n + d[:, 0])
         return bool(np.all(fwd[1:] != fwd[:-1]) and np.array_equal(fwd, rev))
 
+    def _watertight(self) -> bool:
+        w = self.__dict__.get("_is_watertight")
+        if w is None:
+            w = self.watertight
+            object.__setattr__(self, "_is_watertight", w)  # (kept, as the tree is)
+        return w
+
     def winding_at(self, P: np.ndarray) -> np.ndarray:
         """The winding number at points ``P`` (mesh or polygon): exact sums, or for a watertight
         mesh the fast winding number (``WindingTree``) rounded to the integer it approximates,
@@ -313,7 +320,7 @@ class Shape:
         P = np.asarray(P, np.float64)
         if self.kind != "mesh":
             return winding_number_2d(self.V, self.E, P)
-        if len(P) * len(self.E) < FAST_WINDING_PAIRS or not self.watertight:
+        if len(P) * len(self.E) < FAST_WINDING_PAIRS or not self._watertight():
             return winding_number_3d(self.V, self.E, P)
         tree = self.__dict__.get("_tree")
         if tree is None:
@@ -389,9 +396,12 @@ class Shape:
         return point_segment_distance(P, self.V[self.E[e, 0]], self.V[self.E[e, 1]])
 
     def surely_beyond(self, P: np.ndarray, e: np.ndarray, h: float) -> np.ndarray:
-        """Pairs (P[i], element e[i]) whose distance is at least ``h`` by two lower bounds: the
-        distance to the element's bounding ball (about its vertices' mean) and to its plane (a
-        triangle's; a segment's line in 2D)."""
+        """Pairs (P[i], element e[i]) whose distance is at least ``h`` by two lower bounds, each
+        with a margin of ``1e-9`` of itself over the rounding of the exact distance: the distance
+        to the element's bounding ball (about its vertices' mean), and along the element's unit
+        normal (a triangle's; a segment's in 2D) the nearest vertex's offset when every vertex is
+        on one side of the point (the element lies in their convex hull; a degenerate element's
+        normal may point anywhere, and the bound still holds)."""
         bounds = self.__dict__.get("_bounds")
         if bounds is None:
             X = self.V[self.E]                              # (m, k, dim)
@@ -403,13 +413,17 @@ class Shape:
                 t = X[:, 1] - X[:, 0]
                 n = np.stack([-t[:, 1], t[:, 0]], axis=1)
             ln = np.sqrt((n * n).sum(axis=1))
-            n = n / np.where(ln > 0, ln, 1.0)[:, None]
-            bounds = (c, R, n, (n * X[:, 0]).sum(axis=1), ln > 0)
+            n = n / np.where(ln > 0, ln, 1.0)[:, None]      # (a zero normal bounds nothing)
+            bounds = (c, R, n, np.einsum("mkd,md->mk", X, n))
             object.__setattr__(self, "_bounds", bounds)     # (a frozen dataclass: built once, kept)
-        c, R, n, d0, flat = bounds
+        c, R, n, dk = bounds
+        slack = 1.0 + 1e-9
         q = P - c[e]
-        beyond = np.einsum("ij,ij->i", q, q) >= (R[e] + h) ** 2
-        beyond |= (np.abs(np.einsum("ij,ij->i", P, n[e]) - d0[e]) >= h) & flat[e]
+        beyond = np.einsum("ij,ij->i", q, q) >= ((R[e] + h) * slack) ** 2
+        sk = np.einsum("ij,ij->i", P, n[e])[:, None] - dk[e]      # each vertex's offset along n
+        side = np.abs(sk).min(axis=1)
+        one_side = np.all(sk > 0, axis=1) | np.all(sk < 0, axis=1)
+        beyond |= one_side & (side >= h * slack)
         return beyond
 
 

@@ -142,31 +142,71 @@ def test_the_fast_winding_number_of_a_watertight_mesh_is_the_exact_integer(name)
     assert np.array_equal(np.abs(np.round(exact[-4000:-2000])) + np.abs(np.round(exact[-2000:])), np.ones(2000))
     flipped = G.Shape("mesh", 3, V=V, E=np.concatenate([F[:1, ::-1], F[1:]]))
     assert not flipped.watertight and flipped.boundary_edges == 0
-    np.testing.assert_array_equal(flipped.winding_at(P[:500]), G.winding_number_3d(V, flipped.E, P[:500]))
+    np.testing.assert_array_equal(flipped.winding_at(P[:2000]), G.winding_number_3d(V, flipped.E, P[:2000]))
 
 
-@pytest.mark.parametrize("kind", ["mesh", "polygon"])
+def test_a_point_the_fast_winding_number_leaves_ambiguous_is_summed_exactly(monkeypatch):
+    """With no margin trusted, every point of a watertight mesh is summed exactly: ``winding_at``
+    then returns the exact sums themselves, unrounded."""
+    V, F = G.read_mesh(os.path.join(ASSETS, "torus.obj"))
+    ax = np.linspace(-1.5, 1.5, 30) + 1e-3
+    P = np.stack(np.meshgrid(ax, ax, np.linspace(-0.5, 0.5, 10), indexing="ij"), -1).reshape(-1, 3)
+    assert len(P) * len(F) >= G.FAST_WINDING_PAIRS
+    monkeypatch.setattr(G, "FAST_WINDING_TRUST", -1.0)
+    exact = G.winding_number_3d(V, F, P)
+    assert np.array_equal(G.Shape("mesh", 3, V=V, E=F).winding_at(P), exact)
+    assert not np.array_equal(exact, np.round(exact))      # (round-off: unrounded sums)
+
+
+def _star(n=40, r_in=0.45):
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    r = np.where(np.arange(n) % 2 == 0, 1.0, r_in)
+    return np.stack([r * np.cos(t), r * np.sin(t)], 1)
+
+
+@pytest.mark.parametrize("kind", ["mesh", "slivers", "polygon"])
 def test_pairs_the_sdf_skips_are_never_nearer_than_the_band(kind):
-    """The collider SDF measures only pairs its two lower bounds (bounding ball, triangle plane)
-    do not put at ``h`` or beyond: for random points around a torus (or a star polygon) and
-    random elements, every skipped pair's exact distance is at least h, and the bounds skip a
-    fifth or more of the pairs of the elements' dilated bounding boxes."""
+    """The collider SDF measures only pairs its two lower bounds (bounding ball; the vertices'
+    offsets along the element's normal) do not put at ``h`` or beyond: for random points around
+    a torus, random collinear (degenerate) triangles and a star polygon, every skipped pair's
+    exact distance is at least h, and the bounds skip a share of the pairs of the elements'
+    dilated bounding boxes."""
     rng = np.random.default_rng(5)
     if kind == "mesh":
         V, F = G.read_mesh(os.path.join(ASSETS, "torus.obj"))
         shape = G.Shape("mesh", 3, V=V, E=F)
+    elif kind == "slivers":
+        a, d = rng.normal(size=(2000, 3)), rng.normal(size=(2000, 3))
+        t = rng.uniform(-1, 1, (2000, 2))
+        V = np.concatenate([a, a + t[:, :1] * d, a + t[:, 1:] * d])        # three points on a line
+        shape = G.Shape("mesh", 3, V=V, E=np.arange(6000).reshape(3, 2000).T)
     else:
-        t = np.linspace(0, 2 * np.pi, 40, endpoint=False)
-        r = np.where(np.arange(40) % 2 == 0, 1.0, 0.45)
-        shape = G.polygon_shape(np.stack([r * np.cos(t), r * np.sin(t)], 1))
+        shape = G.polygon_shape(_star())
     e = rng.integers(0, len(shape.E), 60000)
     lo, hi = shape._element_boxes()
     h = 0.1
     P = rng.uniform(lo[e] - h, hi[e] + h)                 # the dilated boxes' points, as the SDF visits
     skip = shape.surely_beyond(P, e, h)
     d = shape.distance_pairs(P, e)
-    assert (d[skip] >= h * (1 - 1e-12)).all()
-    assert 0.2 < skip.mean() < 1.0 and (d[~skip] < h).any()
+    assert (d[skip] >= h).all()
+    assert 0.02 < skip.mean() < 1.0 and (d[~skip] < h).any()
+
+
+@pytest.mark.parametrize("res", [24, 40, 64])
+def test_the_sdf_is_the_same_with_and_without_the_skipped_pairs(res, monkeypatch):
+    """Skipping pairs leaves every node's value as measuring them gives, bit for bit: a box
+    whose faces lie on grid planes (distances tie with the band at many nodes), the shipped
+    bowl, and a star polygon."""
+    V, F = np.array([[x, y, z] for x in (0.3, 0.7) for y in (0.2, 0.6) for z in (0.1, 0.9)]), CUBE_F
+    bowl_V, bowl_F = G.read_mesh(os.path.join(ASSETS, "bowl.obj"))
+    shapes = [G.Shape("mesh", 3, V=V, E=F), G.Shape("mesh", 3, V=0.45 * bowl_V + 0.5, E=bowl_F),
+              G.polygon_shape(0.3 * _star() + 0.5)]
+    dx = 1.0 / res
+    got = [G._signed_distance(s, (res + 1,) * s.dim, dx, 4) for s in shapes]
+    monkeypatch.setattr(G.Shape, "surely_beyond", lambda self, P, e, h: np.zeros(len(P), bool))
+    want = [G._signed_distance(s, (res + 1,) * s.dim, dx, 4) for s in shapes]
+    for g, w in zip(got, want):
+        assert np.array_equal(g, w)
 
 
 def test_polygon_winding_number_is_exact_either_orientation():
