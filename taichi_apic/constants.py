@@ -90,10 +90,7 @@ class Constants:
 
     def set(self, i: int, value):
         """Slot ``i`` takes ``value`` (the table is written again: one kernel, the one ``place`` ran)."""
-        if not self.placed:
-            raise RuntimeError("Constants.set: this table's numbers are compiled into the kernels")
-        self.values[i] = float(value)
-        self._upload()
+        self.update({i: value})
 
     def update(self, values):
         """Several slots at once ({index: value}), written to the table in one upload."""

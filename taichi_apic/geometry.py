@@ -42,7 +42,7 @@ import math
 import os
 import sys
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import Optional, Tuple
 
 import numpy as np
@@ -292,7 +292,7 @@ class Shape:
         _, counts = np.unique(e, axis=0, return_counts=True)
         return int(np.count_nonzero(counts == 1))
 
-    @property
+    @cached_property
     def watertight(self) -> bool:
         """A mesh whose every directed edge (a, b) is met once, and (b, a) once: closed and
         consistently oriented, so its winding number is an integer off the surface."""
@@ -306,13 +306,6 @@ class Shape:
         rev = np.sort(d[:, 1].astype(np.int64) * n + d[:, 0])
         return bool(np.all(fwd[1:] != fwd[:-1]) and np.array_equal(fwd, rev))
 
-    def _watertight(self) -> bool:
-        w = self.__dict__.get("_is_watertight")
-        if w is None:
-            w = self.watertight
-            object.__setattr__(self, "_is_watertight", w)  # (kept, as the tree is)
-        return w
-
     def winding_at(self, P: np.ndarray) -> np.ndarray:
         """The winding number at points ``P`` (mesh or polygon): exact sums, or for a watertight
         mesh the fast winding number (``WindingTree``) rounded to the integer it approximates,
@@ -320,13 +313,9 @@ class Shape:
         P = np.asarray(P, np.float64)
         if self.kind != "mesh":
             return winding_number_2d(self.V, self.E, P)
-        if len(P) * len(self.E) < FAST_WINDING_PAIRS or not self._watertight():
+        if len(P) * len(self.E) < FAST_WINDING_PAIRS or not self.watertight:
             return winding_number_3d(self.V, self.E, P)
-        tree = self.__dict__.get("_tree")
-        if tree is None:
-            tree = WindingTree(self.V, self.E)
-            object.__setattr__(self, "_tree", tree)         # (a frozen dataclass: built once, kept)
-        w = tree.winding(P)
+        w = self._winding_tree.winding(P)
         r = np.round(w)
         unsure = np.abs(w - r) > FAST_WINDING_TRUST
         if unsure.any():
@@ -395,6 +384,28 @@ class Shape:
             return point_triangle_distance(P, a, b, c)
         return point_segment_distance(P, self.V[self.E[e, 0]], self.V[self.E[e, 1]])
 
+    # what is built once per shape and kept on it (``cached_property`` writes the instance's
+    # dict, which a frozen dataclass allows; equality reads only the fields)
+    @cached_property
+    def _winding_tree(self) -> "WindingTree":
+        return WindingTree(self.V, self.E)
+
+    @cached_property
+    def _element_bounds(self):
+        """Per element: its vertices' mean c, the radius R of the ball about c holding it, its
+        unit normal n (zero for a degenerate element) and each vertex's offset n . X_k."""
+        X = self.V[self.E]                              # (m, k, dim)
+        c = X.mean(axis=1)
+        R = np.sqrt(((X - c[:, None, :]) ** 2).sum(axis=2).max(axis=1))
+        if self.kind == "mesh":
+            n = np.cross(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0])
+        else:
+            t = X[:, 1] - X[:, 0]
+            n = np.stack([-t[:, 1], t[:, 0]], axis=1)
+        ln = np.sqrt((n * n).sum(axis=1))
+        n = n / np.where(ln > 0, ln, 1.0)[:, None]      # (a zero normal bounds nothing)
+        return c, R, n, np.einsum("mkd,md->mk", X, n)
+
     def surely_beyond(self, P: np.ndarray, e: np.ndarray, h: float) -> np.ndarray:
         """Pairs (P[i], element e[i]) whose distance is at least ``h`` by two lower bounds, each
         with a margin of ``1e-9`` of itself over the rounding of the exact distance: the distance
@@ -402,21 +413,7 @@ class Shape:
         normal (a triangle's; a segment's in 2D) the nearest vertex's offset when every vertex is
         on one side of the point (the element lies in their convex hull; a degenerate element's
         normal may point anywhere, and the bound still holds)."""
-        bounds = self.__dict__.get("_bounds")
-        if bounds is None:
-            X = self.V[self.E]                              # (m, k, dim)
-            c = X.mean(axis=1)
-            R = np.sqrt(((X - c[:, None, :]) ** 2).sum(axis=2).max(axis=1))
-            if self.kind == "mesh":
-                n = np.cross(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0])
-            else:
-                t = X[:, 1] - X[:, 0]
-                n = np.stack([-t[:, 1], t[:, 0]], axis=1)
-            ln = np.sqrt((n * n).sum(axis=1))
-            n = n / np.where(ln > 0, ln, 1.0)[:, None]      # (a zero normal bounds nothing)
-            bounds = (c, R, n, np.einsum("mkd,md->mk", X, n))
-            object.__setattr__(self, "_bounds", bounds)     # (a frozen dataclass: built once, kept)
-        c, R, n, dk = bounds
+        c, R, n, dk = self._element_bounds
         slack = 1.0 + 1e-9
         q = P - c[e]
         beyond = np.einsum("ij,ij->i", q, q) >= ((R[e] + h) * slack) ** 2

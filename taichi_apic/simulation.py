@@ -150,11 +150,10 @@ class Simulation:
         iteration caps and volume correction are built into the solver), in what a number
         compiles (a zero gravity component or viscosity, the FLIP blend's ends, beta = 0), or in
         a material's density (the particles' masses were seeded from it): ``rebuild`` for those."""
-        from dataclasses import replace as with_
-
         from taichi_apic.constants import compiled_scene
+
         def code(sc):           # retime takes the time section and the projection's kind and tolerance
-            return with_(compiled_scene(sc), time=None, pressure=with_(sc.pressure, kind=None, tol=None))
+            return replace(compiled_scene(sc), time=None, pressure=replace(sc.pressure, kind=None, tol=None))
         what = _first_difference(code(scene), code(self.scene), "")
         if what is not None:
             raise ValueError(f"{what}: the change reaches what the kernels compile (a model, a zero, "

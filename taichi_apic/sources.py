@@ -71,9 +71,6 @@ class ParticleSources:
         self.inv_dx = 1.0 / self.dx
         self.cells = tuple(plan.cells)
         self.solver = solver         # its gravity read at run time (``gravity_vector``)
-        # the emitted particles' mass (a material's density) read at run time from the solver's
-        # table (``constants.py``): another density compiles no emit kernel
-        self.consts = solver.consts
         self.x_lo = float(lo)
         self.x_hi = tuple(float(h) for h in hi)
         self.binning = binning
@@ -146,7 +143,9 @@ class ParticleSources:
                 shape=e.shape, lo=tuple(e.min or ()), hi=tuple(e.max or ()), center=tuple(e.center or ()),
                 radius=float(e.radius or 0.0), mass=float(plan.materials[mat].density) * dx ** dim / e.ppc,
                 mat=mat, slots=len(pts)))
-            em[-1].mass_c = self.consts.add(em[-1].mass)
+            # the emitted particles' mass (a material's density) read at run time from the
+            # solver's table (``constants.py``): another density compiles no emit kernel
+            em[-1].mass_c = self.solver.consts.add(em[-1].mass)
             k0 += len(pts)
         f = np.float64 if self.real == ti.f64 else np.float32
         self.slot_x = ti.Vector.field(dim, self.real, k0)
