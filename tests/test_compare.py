@@ -45,3 +45,30 @@ def test_dam_break_metrics_against_reference():
     from taichi_apic.scene.loader import load_scene
     dam = DamBreak.of(load_scene(os.path.join(ROOT, "scenes", "mpm_dam_break_2d.toml")))
     assert abs(dam.a - 0.2) < 1e-12 and abs(dam.height - 0.4) < 1e-12
+
+
+def test_a_fluids_volume_is_the_cells_its_particles_fill_from_frame_0_and_after_a_reset():
+    """The fluid's volume (``compare.volume_of``: FLUID cells x dx^2) at frame 0 is the cells the
+    seeded particles fill, counted here from the positions with NumPy (a new solver had marked
+    no cell yet, so every fluid variant's volume drift was NaN), it changes as the column
+    falls, and a reset measures the seeded state's again, not the last step's cells."""
+    import numpy as np
+
+    from taichi_apic.compare import volume_of
+    from taichi_apic.scene.loader import load_scene
+    from taichi_apic.simulation import Simulation
+    from dataclasses import replace
+    scene = load_scene(os.path.join(ROOT, "scenes", "dam_break_2d.toml"))
+    scene = replace(scene, domain=replace(scene.domain, resolution=32))
+    sim = Simulation(scene)
+    dx = scene.domain.dx
+
+    def filled(x):
+        return len({tuple(c) for c in np.floor(x / dx).astype(int)}) * dx * dx
+    v0 = volume_of(sim)
+    assert v0 == filled(sim.particles()["x"]) and v0 > 0
+    for _ in range(6):
+        sim.advance_frame()
+    assert volume_of(sim) == filled(sim.particles()["x"]) and volume_of(sim) != v0
+    sim.reset()
+    assert volume_of(sim) == v0

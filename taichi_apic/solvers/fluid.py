@@ -244,10 +244,20 @@ class FluidSolver(Solver):
 
     # ------------------------------------------------------------------ set-up
     def load(self, s):
+        """Seeded particles in, at t = 0: the cells marked for them (so the volume the seeded
+        state fills is measured at frame 0 as at any later frame) and no projection yet (a
+        reset's first diagnostics row reports none, as a new solver's does)."""
         self.state.load(s, self.x_lo, self.x_hi)
         if self.sources is not None:
             self.sources.reset()
+        self.last_solve = None
+        self.last_dt = 0.0
+        self.div_before[None] = 0
+        self.div_after[None] = 0
         self.after_load()
+        if self.poses is not None:
+            self.poses.update(0.0, 0.0)     # the moving colliders where they start
+        self.mark_cells()
 
     @ti.kernel
     def measure_speed(self):
