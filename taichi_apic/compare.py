@@ -206,21 +206,76 @@ def run(args) -> int:
     return 0
 
 
-def run_variant(name, label, scene, out, quiet, images=True, guard=False, diagnostics_csv=None):
+class Reuse:
+    """What one variant built, kept for the next: its Simulation, frame renderer and guard scan.
+
+    A scene that differs from the last one's only in numbers ``Simulation.update`` takes (the
+    materials' numbers but density, gravity, the time section, a FLIP fraction, the projection's
+    tolerance) runs on the same Simulation, reset to its seeded state: no kernel is compiled or
+    loaded again, as a variant on a fresh program still loads its kernels from the cache and
+    turns their source into IR.  Any other scene is built anew, after ``new_program()`` (a
+    fresh Taichi program: its fields get the ids a new process gives them, so its kernels load
+    from the cache).  ``builds`` counts the Simulations built."""
+
+    def __init__(self, new_program=None):
+        self.new_program = new_program
+        self.builds = 0
+        self.drop()
+
+    def drop(self):
+        """Build the next variant anew (after a failure: nothing of this run is trusted)."""
+        self.sim = self.renderer = self.scan = None
+
+    def simulation(self, scene):
+        from taichi_apic.simulation import Simulation
+        if self.sim is not None:
+            try:
+                self.sim.update(scene)
+            except ValueError:
+                self.drop()
+            else:
+                self.sim.reset()
+                return self.sim
+        if self.new_program is not None:
+            self.new_program()
+        self.sim = Simulation(scene)
+        self.builds += 1
+        return self.sim
+
+    def frame_renderer(self, scene, capacity):
+        from taichi_apic.outputs import FrameRenderer
+        if self.renderer is None:
+            self.renderer = FrameRenderer(scene, capacity)
+        return self.renderer
+
+    def guard(self, sim):
+        from taichi_apic.guard import Guard
+        g = Guard(sim, scan=self.scan)
+        self.scan = g.scan
+        return g
+
+
+def run_variant(name, label, scene, out, quiet, images=True, guard=False, diagnostics_csv=None, reuse=None):
     """Run one variant with a recording observer; returns its rows, timings and status.
 
     ``images``: write ``out/frames/*.png`` (compare needs them).  ``guard``: put the run guard
     (``guard.Guard``) before the recorder, so a blow-up stops the run there and ``status`` is
     the guard's one-line diagnosis (``failure`` too).  ``diagnostics_csv``: a path that gets
     every frame's diagnostics row (``outputs.DiagnosticsCSV``).  ``cpu`` in the result: the
-    process CPU seconds of the steps, measured as ``wall`` is (compile time taken out)."""
+    process CPU seconds of the steps, measured as ``wall`` is (compile time taken out).
+    ``reuse``: a ``Reuse`` carrying the last variant's Simulation over (dropped after a run that
+    did not end ok)."""
     from taichi_apic.render.writer import write_png_atomic
     from taichi_apic.simulation import Simulation
     from taichi_apic.outputs import FrameRenderer, Notices
     from taichi_apic.validation import DamBreak
     os.makedirs(os.path.join(out, "frames") if images else out, exist_ok=True)
-    sim = Simulation(scene)
-    renderer = FrameRenderer(scene, sim.capacity) if images else None
+    if reuse is None:
+        sim = Simulation(scene)
+        renderer = FrameRenderer(scene, sim.capacity) if images else None
+    else:
+        sim = reuse.simulation(scene)
+        renderer = reuse.frame_renderer(scene, sim.capacity) if images else None
     dam = DamBreak.of(scene)
     rows = []
     wall = 0.0
@@ -275,13 +330,19 @@ def run_variant(name, label, scene, out, quiet, images=True, guard=False, diagno
     observers = [Notices(), Recorder()]
     if guard:
         from taichi_apic.guard import Guard
-        observers.insert(1, Guard(sim))
+        observers.insert(1, Guard(sim) if reuse is None else reuse.guard(sim))
     try:
         end = sim.run(observers)
+    except BaseException:
+        if reuse is not None:
+            reuse.drop()
+        raise
     finally:
         if diag is not None:
             diag.close()
     status = "ok" if end.stop is None else end.stop.reason
+    if reuse is not None and end.stop is not None:
+        reuse.drop()
     failure = None
     if end.stop is not None and end.stop.reason == "guard":
         failure = status = end.stop.failure.message(scene.source)

@@ -336,9 +336,12 @@ class Guard:
     uninterrupted one.
     """
 
-    def __init__(self, sim, energy_jump: float = DEFAULT_ENERGY_JUMP, energy_budget: Optional[float] = None):
+    def __init__(self, sim, energy_jump: float = DEFAULT_ENERGY_JUMP, energy_budget: Optional[float] = None,
+                 scan: Optional["ParticleScan"] = None):
         self.sim = sim
-        self.scan = ParticleScan(sim.solver)
+        # another guard's scan of the same solver (a sweep's variants on one Simulation): its
+        # kernels are compiled already
+        self.scan = scan if scan is not None and scan.s is sim.solver else ParticleScan(sim.solver)
         self.energy_jump = float(energy_jump)
         if energy_budget is None:
             energy_budget = DEFAULT_ENERGY_BUDGET if self.energy_jump > 0 else 0.0

@@ -20,12 +20,17 @@ recorded with the guard's one-line diagnosis).  Writes:
 * ``DIR/pareto.png``: the first metric's error against wall time, the front drawn
   (needs matplotlib; skipped with a note without it).
 
-Serially each variant runs on a fresh Taichi program too, so one that differs from an earlier
-one only in numbers the kernels read at run time (``constants.py``) loads its kernels from the
-cache.  ``--workers N`` / ``--scheduler ADDRESS`` run the variants on Dask workers (one task per
-variant, each in a fresh Taichi runtime); the task is the same function the serial path
-calls, it writes nothing and returns the summary row and the variant's files, which this
-process writes.  Rows are the same as a serial run's apart from the timing columns.
+Serially, variants that differ only in numbers a built Simulation takes (``Simulation.update``:
+the materials' numbers but density, gravity, the time section, a FLIP fraction, the projection's
+tolerance) run one after another on one Simulation, reset to the seeded state
+(``compare.Reuse``, ``reuse_groups``): no kernel is compiled or loaded again, and every row and
+file is the one the variant gives built alone.  Each Simulation is built on a fresh Taichi
+program, as a Dask task's is, so kernels an earlier build compiled load from the cache;
+``--no-reuse`` builds every variant so.  ``--workers N`` / ``--scheduler ADDRESS`` run the
+variants on Dask workers (one task per variant, each in a fresh Taichi runtime); the task is
+the same function the serial path calls, it writes nothing and returns the summary row and the
+variant's files, which this process writes.  Rows are the same as a serial run's apart from the
+timing columns.
 """
 from __future__ import annotations
 
@@ -79,6 +84,9 @@ def add_arguments(p):
     p.add_argument("--arch", default=None, help="cpu | gpu | cuda | vulkan | metal (default: the scene's)")
     p.add_argument("--quiet", action="store_true", help="no progress lines and no table on the console")
     p.add_argument("--no-resume", action="store_true", help="rerun variants already in summary.csv")
+    p.add_argument("--no-reuse", action="store_true",
+                   help="serially, build every variant anew on a fresh Taichi program (kernels from the cache) "
+                        "instead of running variants that differ only in run-time numbers on one Simulation")
     add_cluster_arguments(p)
 
 
@@ -289,17 +297,17 @@ def summary_of(r) -> dict:
                 compile_s=float(r["compile"]), **metrics)
 
 
-def run_one(data, source, name, images=False):
+def run_one(data, source, name, images=False, reuse=None):
     """Run one variant (the serial path calls this in-process, a Dask worker in its own runtime):
     the guard on, its files written to a temporary folder and returned with the summary row
     ({'summary': {...}, 'files': {relative path: bytes}}); nothing is written where the client
-    writes."""
+    writes.  ``reuse``: ``compare.Reuse``, the last variant's Simulation carried over."""
     from taichi_apic.compare import run_variant
     from taichi_apic.scene.loader import scene_from_dict, scene_to_toml
     scene = scene_from_dict(data, source=source)
     with tempfile.TemporaryDirectory(prefix="taichi_apic_sweep_") as tmp:
         r = run_variant(name, name, scene, tmp, True, images=images, guard=True,
-                        diagnostics_csv=os.path.join(tmp, "diagnostics.csv"))
+                        diagnostics_csv=os.path.join(tmp, "diagnostics.csv"), reuse=reuse)
         summary = summary_of(r)
         files = {"scene.toml": scene_to_toml(scene).encode()}
         for root, _dirs, names in os.walk(tmp):
@@ -560,7 +568,7 @@ def run(args) -> int:
                   f"{time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
 
     try:
-        _run_todo(args, variants, todo, arch, finished)
+        builds = _run_todo(args, variants, todo, arch, finished, scenes)
     except KeyboardInterrupt:
         print(f"\ninterrupted: {done} of {total} variants are in {path}; the same command continues "
               f"from there", file=sys.stderr)
@@ -575,16 +583,36 @@ def run(args) -> int:
                       + (f"\npoints: {', '.join(keys)}" if keys else ""))
     if not quiet:
         print(text)
+        built = "" if builds is None else f", {builds} Simulation{'s' if builds != 1 else ''} built"
         print(f"wrote {out}/summary.csv, summary.md" + ("" if note else ", pareto.png")
-              + f", variants/ ({total} variants, {sum(r.get('status') != 'ok' for r in rows)} failed)")
+              + f", variants/ ({total} variants, {sum(r.get('status') != 'ok' for r in rows)} failed{built})")
         if note:
             print(f"note: {note}")
     return 0
 
 
-def _run_todo(args, variants, todo, arch, finished):
+def reuse_groups(scenes, todo):
+    """``todo`` (variant indices) in groups that can run on one Simulation (``compare.Reuse``):
+    the same built part (``Simulation.built_part``) and densities; groups in order of their first
+    variant, each in the variants' order."""
+    from taichi_apic.simulation import Simulation
+    keys, groups = [], []
+    for k in todo:
+        sc = scenes[k]
+        key = (Simulation.built_part(sc), tuple(float(m.density) for m in sc.materials))
+        if key in keys:
+            groups[keys.index(key)].append(k)
+        else:
+            keys.append(key)
+            groups.append([k])
+    return groups
+
+
+def _run_todo(args, variants, todo, arch, finished, scenes):
     """Run the variants ``todo`` (indices) serially or on the Dask cluster asked for; ``finished(k, result
-    or exception)`` as each ends."""
+    or exception)`` as each ends.  Serially, the variants of a group (``reuse_groups``) run one
+    after another on one Simulation, unless ``--no-reuse``.  Returns how many Simulations the
+    serial path built (None on a cluster: one per variant)."""
     from taichi_apic.studies.accuracy import cluster_of
     cluster = cluster_of(args) if todo else None
     if cluster is not None:
@@ -593,17 +621,24 @@ def _run_todo(args, variants, todo, arch, finished):
         with cluster:
             for i, res in map_calls(cluster, run_one, arg_list, arch=arch, threads=args.threads or 1):
                 finished(todo[i], res)
-    elif todo:
-        from taichi_apic.studies.distributed import fresh_runtime
-        for k in todo:
+        return None
+    if not todo:
+        return 0
+    from taichi_apic.compare import Reuse
+    from taichi_apic.studies.distributed import fresh_runtime
+    # a Simulation is built on a fresh Taichi program, as a Dask task's is: its fields get
+    # the SNode ids a new process gives them, so kernels another build compiled load from
+    # the cache; the variants of a group then run on it, updated and reset, loading nothing
+    reuse = Reuse(new_program=lambda: fresh_runtime(arch, args.threads))
+    order = [[k] for k in todo] if getattr(args, "no_reuse", False) else reuse_groups(scenes, todo)
+    for group in order:
+        reuse.drop()
+        for k in group:
             name, _values, data = variants[k]
-            # each variant on a fresh Taichi program, as a Dask task is: its fields get the SNode
-            # ids a new process gives them, so a variant that differs from one run before only in
-            # numbers the kernels read at run time (a material's E, gravity, the FLIP fraction,
-            # the CFL number) loads every kernel from the cache instead of compiling them again
-            fresh_runtime(arch, args.threads)
             try:
-                res = run_one(data, args.scene, name, args.images)
+                res = run_one(data, args.scene, name, args.images, reuse=reuse)
             except Exception as e:      # recorded, as a failed task on a worker is; the others go on
+                reuse.drop()
                 res = e
             finished(k, res)
+    return reuse.builds

@@ -150,11 +150,7 @@ class Simulation:
         iteration caps and volume correction are built into the solver), in what a number
         compiles (a zero gravity component or viscosity, the FLIP blend's ends, beta = 0), or in
         a material's density (the particles' masses were seeded from it): ``rebuild`` for those."""
-        from taichi_apic.constants import compiled_scene
-
-        def code(sc):           # retime takes the time section and the projection's kind and tolerance
-            return replace(compiled_scene(sc), time=None, pressure=replace(sc.pressure, kind=None, tol=None))
-        what = _first_difference(code(scene), code(self.scene), "")
+        what = _first_difference(self.built_part(scene), self.built_part(self.scene), "")
         if what is not None:
             raise ValueError(f"{what}: the change reaches what the kernels compile (a model, a zero, "
                              f"the FLIP blend's ends, a size, a body, ...) or what the solver fixed when "
@@ -163,6 +159,15 @@ class Simulation:
         self.solver.renumber(plan)
         self.retime(scene)
         self.plan = plan
+
+    @staticmethod
+    def built_part(scene):
+        """What a built Simulation of ``scene`` keeps fixed: the scene with the numbers ``update``
+        takes set to one value each (``constants.compiled_scene``, less the time section and the
+        projection's kind and tolerance, which ``retime`` takes).  Two scenes whose built parts are
+        equal can run on one Simulation, unless their densities differ (``update`` refuses those)."""
+        from taichi_apic.constants import compiled_scene
+        return replace(compiled_scene(scene), time=None, pressure=replace(scene.pressure, kind=None, tol=None))
 
     def with_stages(self, stages) -> "Simulation":
         """A new simulation of the same scene, seeding, precision and P2G mode whose plan also

@@ -6,6 +6,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from taichi_apic.cli import main
 from taichi_apic.scene.loader import tomllib
 from taichi_apic.scene_sweep import TIMING, build_variants, parse_sets
@@ -155,23 +157,88 @@ def test_serial_and_dask_workers_give_the_same_rows(tmp_path):
         .splitlines()[1:] != []
 
 
-def test_variants_that_differ_in_run_time_numbers_compile_their_kernels_once(tmp_path):
-    """Each variant runs on a fresh Taichi program, so its fields get the ids a new process
-    gives them: a second and third value of E, gravity and the FLIP fraction load every kernel
-    the first compiled from the cache (Taichi's debug log: no key compiled twice, and each
-    compiled key loaded by the later variants)."""
+def _sweep_log(tmp_path, tag, *extra):
+    """A sweep of three E values on one compiled configuration, in a subprocess on an empty cache
+    with Taichi's debug log: (Taichi keys compiled, keys loaded from the cache, compile log lines,
+    summary rows)."""
     from taichi_apic import runtime
-    env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(tmp_path / "cache"), TI_LOG_LEVEL="debug")
+    env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(tmp_path / f"cache_{tag}"), TI_LOG_LEVEL="debug")
     argv = ["sweep", DISK, "--set", "materials.rubber.E=2e4,3e4,4e4", "--set", "transfer=flip0.9",
-            "--set", "domain.resolution=24", "--frames", "2", "--out", str(tmp_path / "sw"), "--quiet"]
+            "--set", "domain.resolution=24", "--frames", "2", "--out", str(tmp_path / f"sw_{tag}"), *extra]
     p = subprocess.run([sys.executable, "-m", "taichi_apic"] + argv, cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=300)
     log = p.stdout + p.stderr
     assert p.returncode == 0, log[-2000:]
     lines = [ln for ln in log.splitlines() if "compile_and_cache_kernel" in ln]
     compiled, loaded = runtime.cache_log_keys(log)
-    assert len(compiled) > 10 and len(lines) == len(compiled), (len(lines), len(compiled))
-    assert compiled <= loaded, sorted(compiled - loaded)[:5]
-    rows = _rows(tmp_path / "sw" / "summary.csv")
+    rows = _rows(tmp_path / f"sw_{tag}" / "summary.csv")
     assert [r["status"] for r in rows] == ["ok"] * 3
     assert len({r["KE_end_over_max"] + r["L_end_over_start"] for r in rows}) == 3     # E took effect
+    return compiled, loaded, lines, rows, p.stdout
+
+
+def test_variants_that_differ_in_run_time_numbers_compile_their_kernels_once(tmp_path):
+    """Serially, three values of E run on one Simulation: every kernel is compiled once, by the
+    first variant, and the later ones neither compile nor load any (Taichi's debug log).  With
+    --no-reuse each variant is built on a fresh Taichi program, as a Dask task is, so its fields
+    get the ids a new process gives them: the later variants load every kernel the first
+    compiled from the cache."""
+    compiled, loaded, lines, rows, out = _sweep_log(tmp_path, "reuse")
+    assert len(compiled) > 10 and len(lines) == len(compiled), (len(lines), len(compiled))
+    assert not loaded, sorted(loaded)[:5]
+    assert "(3 variants, 0 failed, 1 Simulation built)" in out
+    compiled2, loaded2, lines2, rows2, out2 = _sweep_log(tmp_path, "fresh", "--no-reuse")
+    assert len(compiled2) > 10 and len(lines2) == len(compiled2), (len(lines2), len(compiled2))
+    assert compiled2 <= loaded2, sorted(compiled2 - loaded2)[:5]
+    assert "(3 variants, 0 failed, 3 Simulations built)" in out2
+    assert [{k: v for k, v in r.items() if k not in TIMING} for r in rows] == \
+        [{k: v for k, v in r.items() if k not in TIMING} for r in rows2]
+
+
+def _diagnostics_less_timing(path):
+    rows = _rows(path)
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "pressure_seconds")} for r in rows]
+
+
+@pytest.mark.parametrize("case", ["mpm", "fluid"])
+def test_variants_run_on_one_simulation_equal_variants_built_alone(tmp_path, capsys, case):
+    """The variants a serial sweep runs on one Simulation (updated, reset to the seeded state)
+    give every diagnostics value, every summary value but the timings and every frame (fluid:
+    with --images) that each built alone on a fresh program gives, bit for bit.  MPM: two E values
+    times two transfers, whose variants interleave in the product's order (two Simulations, each
+    running its transfer's variants); fluid: two gravities times two CFL numbers (one Simulation)."""
+    if case == "mpm":
+        scene = DISK
+        sets = ["--set", "materials.rubber.E=2e4,4e4", "--set", "transfer=apic,pic", "--set", "domain.resolution=24"]
+        builds, images = 2, []
+    else:
+        scene = os.path.join(ROOT, "scenes", "dam_break_2d.toml")
+        sets = ["--set", "gravity=[0,-9.81],[0,-5]", "--set", "time.cfl=0.2,1.0", "--set", "domain.resolution=32"]
+        builds, images = 1, ["--images"]
+    outs = {}
+    for tag, extra in (("shared", []), ("alone", ["--no-reuse"])):
+        out = tmp_path / tag
+        assert main(["sweep", scene, *sets, "--frames", "3", "--out", str(out), *images, *extra]) == 0
+        outs[tag] = (out, capsys.readouterr().out)
+    (shared, said), (alone, said_alone) = outs["shared"], outs["alone"]
+    assert f"(4 variants, 0 failed, {builds} Simulation{'s' if builds > 1 else ''} built)" in said
+    assert "(4 variants, 0 failed, 4 Simulations built)" in said_alone
+    rows, rows_alone = _rows(shared / "summary.csv"), _rows(alone / "summary.csv")
+    assert [{k: v for k, v in r.items() if k not in TIMING} for r in rows] == \
+        [{k: v for k, v in r.items() if k not in TIMING} for r in rows_alone]
+    assert all(r["status"] == "ok" for r in rows) and len(rows) == 4
+    last_ke = {_rows(shared / "variants" / r["variant"] / "diagnostics.csv")[-1]["kinetic_energy"] for r in rows}
+    assert len(last_ke) == 4                # every variant's numbers took effect
+    for r in rows:
+        v = r["variant"]
+        d = _diagnostics_less_timing(shared / "variants" / v / "diagnostics.csv")
+        assert d == _diagnostics_less_timing(alone / "variants" / v / "diagnostics.csv") and len(d) == 4
+        if images:
+            frames = sorted(os.listdir(shared / "variants" / v / "frames"))
+            assert frames == [f"{i:05d}.png" for i in range(4)]
+            for f in frames:
+                assert (shared / "variants" / v / "frames" / f).read_bytes() == \
+                    (alone / "variants" / v / "frames" / f).read_bytes()
+    if case == "fluid":     # a reset reports no projection at frame 0, as a new solver does
+        assert all(_rows(shared / "variants" / r["variant"] / "diagnostics.csv")[0]["pressure_iters"] == "0"
+                   for r in rows)
