@@ -184,14 +184,7 @@ def run(args) -> int:
     os.makedirs(out, exist_ok=True)
 
     from taichi_apic import runtime
-
-    def new_program():
-        # each build on a fresh Taichi program: its fields get the ids a new process gives
-        # them, so a second compare of the scene loads every variant's kernels from the cache
-        # (in one program each variant after the first compiled its kernels again)
-        runtime.finalize()
-        runtime.init(scene.output.arch, scene.output.precision, threads=args.threads)
-    reuse = Reuse(new_program=new_program)
+    runtime.init(scene.output.arch, scene.output.precision, threads=args.threads)
     results = []
     for name, label, vsc in v_scenes:
         if not args.quiet:
@@ -199,7 +192,7 @@ def run(args) -> int:
                   + (f" alpha={vsc.transfer.flip_alpha:g}" if vsc.transfer.scheme in ("flip", "apic_flip") else "")
                   + (f" modes={vsc.transfer.modes}" if vsc.transfer.scheme == "polypic" and vsc.transfer.modes else ""),
                   flush=True)
-        results.append(run_variant(name, label, vsc, os.path.join(out, name), args.quiet, reuse=reuse))
+        results.append(run_variant(name, label, vsc, os.path.join(out, name), args.quiet))
 
     frames = min(r["frames"] for r in results)
     write_summary(out, results)

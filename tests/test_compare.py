@@ -2,8 +2,6 @@
 import csv
 import math
 import os
-import subprocess
-import sys
 
 from taichi_apic.cli import main
 from taichi_apic.validation import DamBreak, martin_moyce_front, rms_against
@@ -28,24 +26,6 @@ def test_compare_transfers_on_the_mpm_dam_break(tmp_path, capsys):
         assert abs(float(r["mass_drift"])) < 1e-6
     md = (out / "summary.md").read_text().splitlines()
     assert md[0].startswith("| variant |") and len(md) == 4
-    # each variant is built on a fresh Taichi program: compared alone (first, not second), FLIP 0.95
-    # loads every kernel from the cache the run above wrote (Taichi's debug log) and gives its row
-    from taichi_apic import runtime
-    from tests.util import fresh_taichi
-    fresh_taichi()              # the last variant's program writes its kernels to the cache
-    env = dict(os.environ, TI_LOG_LEVEL="debug")
-    p = subprocess.run([sys.executable, "-m", "taichi_apic", "compare", scene, "--transfers", "flip0.95",
-                        "--frames", "3", "--grid", "32", "--res", "64x32", "--video", "none",
-                        "--out", str(tmp_path / "alone"), "--quiet"],
-                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr[-2000:]
-    compiled, loaded = runtime.cache_log_keys(p.stdout + p.stderr)
-    assert not compiled and len(loaded) > 10, (sorted(compiled)[:5], len(loaded))
-    with open(tmp_path / "alone" / "summary.csv") as f:
-        alone = list(csv.DictReader(f))
-    timing = ("wall_per_sim_s", "compile_s")
-    assert [{k: v for k, v in r.items() if k not in timing} for r in alone] == \
-        [{k: v for k, v in rows[1].items() if k not in timing}]
     assert sorted(os.listdir(out / "mpm_flip0.95" / "frames")) == [f"{i:05d}.png" for i in range(4)]
     # bad transfer names are refused with one line
     capsys.readouterr()
