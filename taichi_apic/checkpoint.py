@@ -245,7 +245,7 @@ def rng_state() -> dict:
 class Checkpointer:
     """Writes ``DIR/checkpoints/frame_NNNNN.npz`` from a :class:`Snapshot`; keeps the newest ``keep``."""
 
-    def __init__(self, out: str, scene, every: int = 10, keep: int = 2, threads: int = 0):
+    def __init__(self, out: str, scene, every: int = 10, keep: int = 2, threads: int = 0, sets=None):
         from taichi_apic.scene.loader import scene_to_toml
         self.out = out
         self.every = int(every)
@@ -253,6 +253,7 @@ class Checkpointer:
         self.scene = scene
         self.scene_toml = scene_to_toml(scene)
         self.threads = int(threads)
+        self.sets = list(sets) if sets else None      # the run's --set texts (run.json of a resume shows them)
         self.saved: Optional[str] = None
 
     def due(self, frame: int, last: bool) -> bool:
@@ -263,7 +264,7 @@ class Checkpointer:
         meta = {"format": FORMAT, "clock": snap.clock, "scene_source": self.scene.source,
                 "scene_name": self.scene.name, "arch": self.scene.output.arch, "precision": sim.precision,
                 "threads": self.threads, "p2g_mode": s.p2g_mode,
-                "n_particles": int(s.n), "rng": rng_state(), **snap.extra}
+                "n_particles": int(s.n), "rng": rng_state(), "set": self.sets, **snap.extra}
         if s.state.dynamic:
             # the snapshot's live count (the solver's may have moved on since)
             meta["n_active"] = int(arrays["n_active"])

@@ -61,6 +61,10 @@ _MAX_MEMORY_HELP = ("memory the run may take, e.g. 8G or 500M (default: what the
                     "available, MemAvailable and ulimit -v); a scene estimated above it is refused")
 
 
+_SET_HELP = ("set one scene key, as the file would (repeatable): e.g. --set materials.jelly.E=5e4, "
+             "--set gravity=[0,-5], --set bodies[0].ppc=9, --set time.cfl=0.3, --set transfer=flip0.95")
+
+
 def build_parser(argv=None) -> argparse.ArgumentParser:
     """The parser; given the command line, only the command it names imports its module
     (``study`` pulls in every study, which a plain ``run`` should not wait for)."""
@@ -71,6 +75,7 @@ def build_parser(argv=None) -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run a scene headless: frames, video, diagnostics")
     r.add_argument("scene", nargs="?", help="scene file (.toml); left out with --resume")
     r.add_argument("--frames", type=int, help="number of frames to simulate (overrides time.frames)")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE", help=_SET_HELP)
     r.add_argument("--out", help="output folder (default: out/<scene name>)")
     r.add_argument("--overwrite", action="store_true", help="allow writing into an existing, non-empty output folder")
     r.add_argument("--transfer", help="pic | flip | apic | rpic | polypic | apic_flip, or a transfer name "
@@ -125,6 +130,7 @@ def build_parser(argv=None) -> argparse.ArgumentParser:
 
     c = sub.add_parser("check", help="validate a scene and print the pipeline it would run")
     c.add_argument("scene")
+    c.add_argument("--set", action="append", metavar="KEY=VALUE", help=_SET_HELP)
     for flag in ("--transfer", "--precision", "--arch"):
         c.add_argument(flag)
     c.add_argument("--flip-alpha", type=float)
@@ -138,8 +144,17 @@ def build_parser(argv=None) -> argparse.ArgumentParser:
 
 
 def _load(args):
-    from taichi_apic.scene.loader import apply_overrides, load_scene
-    scene = load_scene(args.scene)
+    from taichi_apic.scene.loader import SceneError, apply_overrides, load_scene, scene_from_dict, tomllib
+    scene = load_scene(args.scene)         # the file's own faults are named as the file's
+    if getattr(args, "set", None):
+        from taichi_apic.scene_sweep import set_values
+        with open(args.scene, "rb") as f:
+            data = tomllib.load(f)
+        set_values(data, args.set)
+        try:
+            scene = scene_from_dict(data, source=args.scene)
+        except SceneError as e:
+            raise UsageError(f"--set {' --set '.join(args.set)}: {e}") from None
     kw = {}
     for name in ("frames", "transfer", "flip_alpha", "res", "precision", "arch", "video", "export",
                  "grid", "order", "modes", "position_beta"):
@@ -252,7 +267,7 @@ def _prepare_out(scene, args) -> str:
 
 
 # options that would change the run; a resumed run takes them from its checkpoint
-_RESUME_FIXED = ("scene", "out", "transfer", "flip_alpha", "modes", "position_beta", "arch", "precision", "res", "grid", "order",
+_RESUME_FIXED = ("scene", "set", "out", "transfer", "flip_alpha", "modes", "position_beta", "arch", "precision", "res", "grid", "order",
                  "video", "export", "render_mode")
 
 
@@ -504,6 +519,7 @@ def _cmd_run(args, rec) -> int:
             raise UsageError("run: no scene file given; allowed: taichi-apic run SCENE.toml [options], "
                              "or taichi-apic run --resume DIR")
         scene = _load(args)
+    rec.sets = list(args.set) if args.set else (ck.meta.get("set") if ck is not None else None)
     # before the output folder, Taichi, the seeding or any field: a scene that cannot fit
     # the memory available is refused in one line
     _memory_check(scene, args)
@@ -608,7 +624,7 @@ def _cmd_run(args, rec) -> int:
     if gui is None:
         snap = ckpt_mod.Snapshot(sim)
         ckpts = ckpt_mod.Checkpointer(out, scene, every=args.checkpoint_every, keep=args.keep_checkpoints,
-                                      threads=threads_now)
+                                      threads=threads_now, sets=rec.sets)
     wall0 = 0.0
     if ck is not None:
         try:

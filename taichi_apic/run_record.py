@@ -50,6 +50,7 @@ class RunRecord:
         self.setup_s: Optional[float] = None
         self.message: Optional[str] = None
         self.resumed_from: Optional[str] = None
+        self.sets: Optional[list] = None   # the run's --set KEY=VALUE texts (a resumed run: its first command's)
         self.wall_before = 0.0            # a resumed run's earlier wall seconds
         self.last_written: Optional[int] = None
         self.sim = None
@@ -132,6 +133,7 @@ class RunRecord:
             "first_frame_s": round(self.frame_times[0], 3) if self.frame_times else None,
             "compile_s": None if self.compile_estimate() is None else round(self.compile_estimate(), 3),
             "resumed_from": self.resumed_from,
+            "set": self.sets,
             "started": self.started, "updated": _now(),
         }
         if status == "running":

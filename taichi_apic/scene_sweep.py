@@ -227,6 +227,17 @@ def parse_sets(sets):
     return out
 
 
+def set_values(data, texts):
+    """``--set KEY=VALUE`` texts of ``run`` and ``check`` (one value each) applied to a scene's
+    TOML data, with the sweep's key paths, values and one-line refusals."""
+    for key, values, opt in parse_sets(texts):
+        if len(values) != 1:
+            raise UsageError(f"{opt}: {len(values)} values; allowed: one value a key here "
+                             f"(taichi-apic sweep runs a list of them)")
+        for steps, v in values[0][1]:
+            set_path(data, steps, v, opt)
+
+
 def _safe(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._=+-]+", "_", text).strip("_") or "_"
 

@@ -87,3 +87,63 @@ def test_bad_scene_gives_one_line_and_exit_2(tmp_path, capsys):
     assert main(["check", scene, "--transfer", "apicc"]) == 2
     assert capsys.readouterr().err.strip() == (
         f"{scene}: --transfer: 'apicc' is not a transfer scheme; allowed: pic, flip, apic, rpic, polypic, apic_flip (did you mean 'apic'?)")
+
+
+def test_set_runs_the_scene_the_edited_file_would(tmp_path, capsys):
+    """``run --set KEY=VALUE`` gives, bit for bit, the diagnostics of the same scene file with those
+    keys edited by hand (a material's E, gravity, the transfer); run.json and the
+    checkpoints name the --set texts, and a resumed run keeps them."""
+    import json
+    import re
+    scene = os.path.join(ROOT, "scenes", "jelly_drop_2d.toml")
+    text = open(scene).read()
+    edited = re.sub(r"(\[materials\.jelly\][^\[]*?)\nE = [^\n]+", r"\1\nE = 3.0e4", text, count=1, flags=re.S)
+    edited = re.sub(r"\ngravity = [^\n]+", "\ngravity = [0.0, -4.0]", edited, count=1)
+    edited = edited.replace('scheme = "apic"', 'scheme = "flip"\nflip_alpha = 0.9', 1)
+    assert edited.count("E = 3.0e4") == 1 and "gravity = [0.0, -4.0]" in edited and "flip_alpha = 0.9" in edited
+    hand = tmp_path / "jelly_drop_2d.toml"          # beside nothing the scene refers to: only primitives
+    hand.write_text(edited)
+    common = ["--frames", "2", "--grid", "24", "--res", "48x48", "--video", "none", "--quiet"]
+    sets = ["--set", "materials.jelly.E=3e4", "--set", "gravity=[0, -4]", "--set", "transfer=flip0.9"]
+    assert main(["run", scene, *sets, "--out", str(tmp_path / "set"), "--checkpoint-every", "1", *common]) == 0
+    assert main(["run", str(hand), "--out", str(tmp_path / "hand"), *common]) == 0
+
+    def rows(d):
+        return [{k: v for k, v in r.items() if k != "wall_s"} for r in read_csv(tmp_path / d / "diagnostics.csv")]
+    assert rows("set") == rows("hand") and float(rows("set")[2]["kinetic_energy"]) > 0
+    rec = json.loads((tmp_path / "set" / "run.json").read_text())
+    assert rec["set"] == ["materials.jelly.E=3e4", "gravity=[0, -4]", "transfer=flip0.9"]
+    assert json.loads((tmp_path / "hand" / "run.json").read_text())["set"] is None
+    os.remove(tmp_path / "set" / "checkpoints" / "frame_00002.npz")
+    assert main(["run", "--resume", str(tmp_path / "set"), "--quiet"]) == 0
+    assert rows("set") == rows("hand")
+    assert json.loads((tmp_path / "set" / "run.json").read_text())["set"] == rec["set"]
+
+
+def test_a_bad_set_gives_one_line_and_exit_2(tmp_path, capsys):
+    scene = os.path.join(ROOT, "scenes", "jelly_drop_2d.toml")
+    cases = [
+        (["--set", "materials.jelly.E"],
+         "--set: 'materials.jelly.E' is not KEY=V1,V2,...; allowed: e.g. --set time.cfl=0.25,0.5 or --set "
+         "transfer=pic,flip0.95,apic"),
+        (["--set", "materials.jelly.E=-5"],
+         f"--set materials.jelly.E=-5: {scene}: materials.jelly.E: -5 is out of range; allowed: E > 0"),
+        (["--set", "materials.jelly.E=1e4,2e4"],
+         "--set materials.jelly.E=1e4,2e4: 2 values; allowed: one value a key here (taichi-apic sweep runs a list "
+         "of them)"),
+        (["--set", "bodies[5].ppc=4"],
+         "--set bodies[5].ppc=4: bodies[5] does not exist: the scene's bodies has 2 entries; allowed: indices 0..1"),
+        (["--set", "materials.jelly.EE=4"], None),
+    ]
+    for extra, want in cases:
+        assert main(["check", scene, *extra]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1, err
+        if want is not None:
+            assert err.strip() == want
+        else:
+            assert err.startswith(f"--set materials.jelly.EE=4: {scene}: materials.jelly.EE: unknown key; allowed: "
+                                  "model, ") and err.strip().endswith("(did you mean 'E'?)")
+    assert main(["run", "--resume", str(tmp_path / "o"), "--set", "time.cfl=0.3"]) == 2
+    assert capsys.readouterr().err.strip().startswith(
+        "--resume: --set cannot change a resumed run (it continues with the settings stored in its checkpoint)")
