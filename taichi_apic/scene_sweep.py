@@ -27,9 +27,10 @@ tolerance) run one after another on one Simulation, reset to the seeded state
 file is the one the variant gives built alone.  Each Simulation is built on a fresh Taichi
 program, as a Dask task's is, so kernels an earlier build compiled load from the cache;
 ``--no-reuse`` builds every variant so.  ``--workers N`` / ``--scheduler ADDRESS`` run the
-variants on Dask workers (one task per variant, each in a fresh Taichi runtime); the task is
-the same function the serial path calls, it writes nothing and returns the summary row and the
-variant's files, which this process writes.  Rows are the same as a serial run's apart from the
+variants on Dask workers: a task per reuse group (the largest halved while workers would be
+idle; a variant a task with ``--no-reuse``), each in a fresh Taichi runtime; the task runs what
+the serial path runs, writes nothing and returns the summary rows and the variants' files, which
+this process writes.  Rows are the same as a serial run's apart from the
 timing columns.
 """
 from __future__ import annotations
@@ -602,6 +603,36 @@ def run(args) -> int:
     return 0
 
 
+def run_batch(items):
+    """Dask task: variants of one reuse group (``items``: ``run_one``'s arguments) one after
+    another on one Simulation, as the serial path runs them; a list with each variant's result,
+    or the exception it raised (the others go on, on a Simulation built anew)."""
+    from taichi_apic.compare import Reuse
+    reuse = Reuse()
+    out = []
+    for data, source, name, images in items:
+        try:
+            out.append(run_one(data, source, name, images, reuse=reuse))
+        except Exception as e:
+            reuse.drop()
+            out.append(e)
+    return out
+
+
+def split_for_workers(groups, workers):
+    """``groups`` with the largest halved until there are at least ``workers`` tasks (or every
+    group is one variant): fewer Simulations where the workers have a task each anyway."""
+    groups = [list(g) for g in groups]
+    while len(groups) < workers:
+        big = max(range(len(groups)), key=lambda i: len(groups[i]))
+        g = groups[big]
+        if len(g) < 2:
+            break
+        half = (len(g) + 1) // 2
+        groups[big:big + 1] = [g[:half], g[half:]]
+    return groups
+
+
 def reuse_groups(scenes, todo):
     """``todo`` (variant indices) in groups that can run on one Simulation (``compare.Reuse``):
     the same built part (``Simulation.built_part``) and densities; groups in order of their first
@@ -622,16 +653,21 @@ def reuse_groups(scenes, todo):
 def _run_todo(args, variants, todo, arch, finished, scenes):
     """Run the variants ``todo`` (indices) serially or on the Dask cluster asked for; ``finished(k, result
     or exception)`` as each ends.  Serially, the variants of a group (``reuse_groups``) run one
-    after another on one Simulation, unless ``--no-reuse``.  Returns how many Simulations the
-    serial path built (None on a cluster: one per variant)."""
+    after another on one Simulation, unless ``--no-reuse``; on a cluster each group is a task
+    (``run_batch``), the largest halved while workers would be idle.  Returns how many
+    Simulations the serial path built (None on a cluster)."""
     from taichi_apic.studies.accuracy import cluster_of
     cluster = cluster_of(args) if todo else None
+    no_reuse = getattr(args, "no_reuse", False)
     if cluster is not None:
         from taichi_apic.studies.distributed import map_calls
-        arg_list = [(variants[k][2], args.scene, variants[k][0], args.images) for k in todo]
         with cluster:
-            for i, res in map_calls(cluster, run_one, arg_list, arch=arch, threads=args.threads or 1):
-                finished(todo[i], res)
+            # a task per reuse group, halved while workers would be left without one
+            tasks = [[k] for k in todo] if no_reuse else split_for_workers(reuse_groups(scenes, todo), cluster.workers)
+            arg_list = [([(variants[k][2], args.scene, variants[k][0], args.images) for k in t],) for t in tasks]
+            for i, res in map_calls(cluster, run_batch, arg_list, arch=arch, threads=args.threads or 1):
+                for k, r in zip(tasks[i], res if isinstance(res, list) else [res] * len(tasks[i])):
+                    finished(k, r)
         return None
     if not todo:
         return 0
@@ -641,7 +677,7 @@ def _run_todo(args, variants, todo, arch, finished, scenes):
     # the SNode ids a new process gives them, so kernels another build compiled load from
     # the cache; the variants of a group then run on it, updated and reset, loading nothing
     reuse = Reuse(new_program=lambda: fresh_runtime(arch, args.threads))
-    order = [[k] for k in todo] if getattr(args, "no_reuse", False) else reuse_groups(scenes, todo)
+    order = [[k] for k in todo] if no_reuse else reuse_groups(scenes, todo)
     for group in order:
         reuse.drop()
         for k in group:

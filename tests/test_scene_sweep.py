@@ -134,7 +134,8 @@ def test_summary_blowup_and_resume(tmp_path, capsys):
 
 
 def _sweep(out, *extra):
-    argv = ["sweep", DISK, "--set", "transfer=pic,apic", "--set", "domain.resolution=24", "--frames", "3",
+    argv = ["sweep", DISK, "--set", "transfer=pic,apic", "--set", "materials.rubber.E=2e4,4e4",
+            "--set", "domain.resolution=24", "--frames", "3",
             "--threads", "1", "--out", str(out), "--quiet", *extra]
     code = f"import sys; from taichi_apic.cli import main; sys.exit(main({argv!r}))"
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
@@ -143,18 +144,30 @@ def _sweep(out, *extra):
 
 
 def test_serial_and_dask_workers_give_the_same_rows(tmp_path):
+    """Each transfer's two E values run on one Simulation, serially and as one task on a worker
+    (two groups for two workers); every row is the same apart from the timings."""
     serial = _sweep(tmp_path / "serial")
     dask = _sweep(tmp_path / "dask", "--workers", "2", "--images")
-    assert [r["variant"] for r in dask] == ["transfer=pic__domain.resolution=24", "transfer=apic__domain.resolution=24"]
+    assert [r["variant"] for r in dask] == [f"transfer={t}__materials.rubber.E={e}__domain.resolution=24"
+                                           for t in ("pic", "apic") for e in ("2e4", "4e4")]
 
     def strip(rows):
         return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
     assert strip(dask) == strip(serial)
     assert all(r["status"] == "ok" for r in dask)
-    frames = tmp_path / "dask" / "variants" / "transfer=apic__domain.resolution=24" / "frames"
+    assert len({r["KE_end_over_max"] for r in dask}) == 4
+    name = "transfer=apic__materials.rubber.E=4e4__domain.resolution=24"
+    frames = tmp_path / "dask" / "variants" / name / "frames"
     assert sorted(os.listdir(frames)) == [f"{i:05d}.png" for i in range(4)]      # written by the client
-    assert (tmp_path / "serial" / "variants" / "transfer=apic__domain.resolution=24" / "diagnostics.csv").read_text() \
-        .splitlines()[1:] != []
+    assert (tmp_path / "serial" / "variants" / name / "diagnostics.csv").read_text().splitlines()[1:] != []
+
+
+def test_reuse_groups_become_a_task_each_the_largest_halved_for_idle_workers():
+    from taichi_apic.scene_sweep import split_for_workers
+    assert split_for_workers([[0, 2], [1, 3]], 2) == [[0, 2], [1, 3]]
+    assert split_for_workers([[0, 1, 2, 3, 4]], 2) == [[0, 1, 2], [3, 4]]
+    assert split_for_workers([[0, 1, 2, 3, 4], [5]], 4) == [[0, 1], [2], [3, 4], [5]]
+    assert split_for_workers([[0], [1]], 8) == [[0], [1]]
 
 
 def _sweep_log(tmp_path, tag, *extra):
