@@ -49,7 +49,7 @@ import sys
 import tempfile
 import time
 
-from taichi_apic.cli import UsageError
+from taichi_apic.cli import UsageError, _clock
 
 # --metric name -> compare.summarize's key, and how it becomes an error (smaller is better)
 METRICS = {
@@ -553,7 +553,7 @@ def run(args) -> int:
         write_summary_csv(path, [{c: _text(v) for c, v in r.items()} for r in rows], columns)
 
     total = len(variants)
-    done = total - len(todo)
+    done = resumed = total - len(todo)
     failed = sum(by_name[n].get("status") != "ok" for n in order if n in by_name and order.index(n) not in todo)
     quiet = args.quiet
     if not quiet and done:
@@ -576,8 +576,12 @@ def run(args) -> int:
         if not quiet:
             what = "ok" if ok else row["status"]
             wall = f"  wall {row['wall_s']:.2f} s, CPU {row['cpu_s']:.2f} s" if ok else ""
+            elapsed = time.perf_counter() - t0
+            ran, left = done - resumed, total - done
+            # the variants left at this process's pace so far (a rough guide: variants differ)
+            eta = f", about {_clock(elapsed / ran * left)} left" if left and ran else ""
             print(f"sweep [{done}/{total}] {label_of(values)}: {what}{wall}  ({failed} failed, "
-                  f"{time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+                  f"{elapsed:.0f} s{eta})", file=sys.stderr, flush=True)
 
     try:
         builds = _run_todo(args, variants, todo, arch, finished, scenes)

@@ -3,6 +3,7 @@ runs; per-variant files, summary.csv / summary.md / pareto.png written by the cl
 a blow-up recorded with the guard's diagnosis, and the same rows serially and on Dask workers."""
 import csv
 import os
+import re
 import subprocess
 import sys
 
@@ -93,6 +94,7 @@ def test_summary_blowup_and_resume(tmp_path, capsys):
              "time.wave_cfl=1.0__transfer=flip__materials.rubber.nu=0.49__time.cfl=1.0__domain.resolution=24"]
     progress = [ln for ln in cap.err.splitlines() if ln.startswith("sweep [")]
     assert len(progress) == 2 and progress[1].startswith("sweep [2/2]") and "(1 failed," in progress[1]
+    assert re.search(r" s, about \d+:\d\d left\)$", progress[0]) and "left" not in progress[1]   # the ETA
     rows = _rows(out / "summary.csv")
     assert [r["variant"] for r in rows] == names
     ok, bad = rows
