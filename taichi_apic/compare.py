@@ -217,8 +217,9 @@ class Reuse:
     fresh Taichi program: its fields get the ids a new process gives them, so its kernels load
     from the cache).  ``builds`` counts the Simulations built."""
 
-    def __init__(self, new_program=None):
+    def __init__(self, new_program=None, program_is_fresh=False):
         self.new_program = new_program
+        self.fresh = program_is_fresh       # the first build needs no new program
         self.builds = 0
         self.drop()
 
@@ -236,8 +237,9 @@ class Reuse:
             else:
                 self.sim.reset()
                 return self.sim
-        if self.new_program is not None:
+        if self.new_program is not None and not self.fresh:
             self.new_program()
+        self.fresh = False
         self.sim = Simulation(scene)
         self.builds += 1
         return self.sim

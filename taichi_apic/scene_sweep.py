@@ -497,8 +497,12 @@ def default_metrics(scene):
     return m
 
 
+def _error_text(exc) -> str:
+    return f"{type(exc).__name__}: {' '.join(str(exc).split())[:300]}"
+
+
 def _error_row(exc):
-    return {"status": f"error: {type(exc).__name__}: {' '.join(str(exc).split())[:300]}"}
+    return {"status": f"error: {exc['error'] if isinstance(exc, dict) else _error_text(exc)}"}
 
 
 def run(args) -> int:
@@ -564,7 +568,7 @@ def run(args) -> int:
     def finished(k, res):
         nonlocal done, failed
         name, values, _data = variants[k]
-        if isinstance(res, Exception):
+        if isinstance(res, Exception) or "error" in res:
             row = _error_row(res)
         else:
             write_variant_files(out, name, res["files"])
@@ -607,19 +611,22 @@ def run(args) -> int:
     return 0
 
 
-def run_batch(items):
-    """Dask task: variants of one reuse group (``items``: ``run_one``'s arguments) one after
-    another on one Simulation, as the serial path runs them; a list with each variant's result,
-    or the exception it raised (the others go on, on a Simulation built anew)."""
+def run_batch(items, arch="cpu", threads=1):
+    """Dask task (in a fresh runtime): variants of one reuse group (``items``: ``run_one``'s
+    arguments) one after another on one Simulation, as the serial path runs them.  Returns each
+    variant's result, or ``{"error": text}`` for one that raised (an exception object inside a
+    result would have to unpickle on the client, which this project's errors do not); the
+    others go on, the next built anew on a fresh runtime."""
     from taichi_apic.compare import Reuse
-    reuse = Reuse()
+    from taichi_apic.studies.distributed import fresh_runtime
+    reuse = Reuse(new_program=lambda: fresh_runtime(arch, threads), program_is_fresh=True)
     out = []
     for data, source, name, images in items:
         try:
             out.append(run_one(data, source, name, images, reuse=reuse))
         except Exception as e:
             reuse.drop()
-            out.append(e)
+            out.append({"error": _error_text(e)})
     return out
 
 
@@ -668,8 +675,10 @@ def _run_todo(args, variants, todo, arch, finished, scenes):
         with cluster:
             # a task per reuse group, halved while workers would be left without one
             tasks = [[k] for k in todo] if no_reuse else split_for_workers(reuse_groups(scenes, todo), cluster.workers)
-            arg_list = [([(variants[k][2], args.scene, variants[k][0], args.images) for k in t],) for t in tasks]
-            for i, res in map_calls(cluster, run_batch, arg_list, arch=arch, threads=args.threads or 1):
+            threads = args.threads or 1
+            arg_list = [([(variants[k][2], args.scene, variants[k][0], args.images) for k in t], arch, threads)
+                        for t in tasks]
+            for i, res in map_calls(cluster, run_batch, arg_list, arch=arch, threads=threads):
                 for k, r in zip(tasks[i], res if isinstance(res, list) else [res] * len(tasks[i])):
                     finished(k, r)
         return None

@@ -118,6 +118,7 @@ class Simulation:
         """Back to the seeded state at t = 0 (particles, sources, clock, stage timers)."""
         self.solver.load(self.seeded)
         self.reset_clock()
+        self.notices = []
 
     def retime(self, scene):
         """Take ``scene``'s time settings (fps, frames, dt, CFL numbers), pressure tolerance

@@ -92,7 +92,7 @@ class ParticleSources:
         if state.dynamic:
             counters["n_active"] = state.n_active
         self._counters = FieldPack(counters)
-        self.reset()
+        self._clear_counters()          # the nozzles' flags and counts start at 0 in new fields
 
     # ------------------------------------------------------------------ set-up
     def _build_emitters(self, solid):
@@ -179,11 +179,19 @@ class ParticleSources:
             box = (tuple(int(c) for c in idx.min(axis=0)), tuple(int(c) for c in idx.max(axis=0)))
         return field, box
 
-    def reset(self):
-        """Counters back to zero (with the particles' reload)."""
+    def _clear_counters(self):
         self._state_host.from_numpy({k: np.zeros(self._state_host.shape(k)) for k in self._state_host.by_name})
         self.nozzles_on = True
         self.capacity_warned = False
+
+    def reset(self):
+        """Back to a new object's state (with the particles' reload): counters at zero, every
+        emitter off with no particle counted in its cells, as before the first substep (a
+        fluid's load marks its cells with them: a nozzle left on would make its cells solid)."""
+        self._clear_counters()
+        if self.em:
+            self.em_on.fill(0)
+            self.em_count.fill(0)
 
     def emitter_on(self, t: float) -> bool:
         return any(e.start <= t and (not e.has_stop or t < e.stop) for e in self.em)

@@ -164,6 +164,23 @@ def test_serial_and_dask_workers_give_the_same_rows(tmp_path):
     assert (tmp_path / "serial" / "variants" / name / "diagnostics.csv").read_text().splitlines()[1:] != []
 
 
+def test_a_dask_task_returns_a_failed_variant_as_text_and_runs_the_rest(tmp_path):
+    """``run_batch`` (a group's task) records a variant that raises as ``{"error": text}``: an
+    exception object inside the result list would have to unpickle on the client, and the
+    project's SceneError does not; the next variant is built anew and runs."""
+    import pickle
+
+    from taichi_apic.scene_sweep import run_batch
+    variants = build_variants(_base(), parse_sets(["materials.rubber.E=2e4,-1,4e4", "domain.resolution=24"]),
+                              frames=1)
+    res = run_batch([(data, DISK, name, False) for name, _v, data in variants])
+    res = pickle.loads(pickle.dumps(res))
+    assert [set(r) for r in res] == [{"summary", "files"}, {"error"}, {"summary", "files"}]
+    assert res[1]["error"].startswith(f"SceneError: {DISK}: materials.rubber.E: -1 is out of range")
+    assert res[0]["summary"]["status"] == res[2]["summary"]["status"] == "ok"
+    assert res[0]["summary"]["KE_end_over_max"] != res[2]["summary"]["KE_end_over_max"]
+
+
 def test_reuse_groups_become_a_task_each_the_largest_halved_for_idle_workers():
     from taichi_apic.scene_sweep import split_for_workers
     assert split_for_workers([[0, 2], [1, 3]], 2) == [[0, 2], [1, 3]]
@@ -210,6 +227,63 @@ def test_variants_that_differ_in_run_time_numbers_compile_their_kernels_once(tmp
         [{k: v for k, v in r.items() if k not in TIMING} for r in rows2]
 
 
+FLUID_WITH_SOURCES = """\
+name = "fluid_sources"
+solver = "fluid"
+dim = 2
+gravity = [0.0, -9.81]
+
+[domain]
+size = [1.0, 1.0]
+resolution = 32
+boundary = "separate"
+wall_cells = 1
+
+[transfer]
+scheme = "flip"
+flip_alpha = 0.95
+
+[time]
+fps = 24
+frames = 5
+
+[materials.water]
+model = "water"
+density = 1000
+
+[[bodies]]
+shape = "box"
+material = "water"
+min = [0.0, 0.0]
+max = [0.5, 0.3]
+velocity = [0.5, 0.0]
+
+[[colliders]]
+type = "box"
+min = [0.7, 0.05]
+max = [0.8, 0.2]
+amplitude = [0.1, 0.0]
+period = 0.3
+
+[[emitters]]
+shape = "box"
+material = "water"
+min = [0.1, 0.1]
+max = [0.2, 0.2]
+velocity = [0.0, -1.0]
+mode = "fill"
+
+[[sinks]]
+shape = "box"
+min = [0.9, 0.0]
+max = [1.0, 0.5]
+
+[render]
+resolution = [64, 64]
+color_by = "speed"
+"""
+
+
 def _diagnostics_less_timing(path):
     rows = _rows(path)
     return [{k: v for k, v in r.items() if k not in ("wall_s", "pressure_seconds")} for r in rows]
@@ -221,14 +295,18 @@ def test_variants_run_on_one_simulation_equal_variants_built_alone(tmp_path, cap
     give every diagnostics value, every summary value but the timings and every frame (fluid:
     with --images) that each built alone on a fresh program gives, bit for bit.  MPM: two E values
     times two transfers, whose variants interleave in the product's order (two Simulations, each
-    running its transfer's variants); fluid: two gravities times two CFL numbers (one Simulation)."""
+    running its transfer's variants); fluid: two gravities times two CFL numbers (one Simulation),
+    with a moving collider, a sink and a nozzle over the water (a reset that left the nozzle on
+    made its cells solid at frame 0: another volume, another volume drift)."""
     if case == "mpm":
         scene = DISK
         sets = ["--set", "materials.rubber.E=2e4,4e4", "--set", "transfer=apic,pic", "--set", "domain.resolution=24"]
         builds, images = 2, []
     else:
-        scene = os.path.join(ROOT, "scenes", "dam_break_2d.toml")
-        sets = ["--set", "gravity=[0,-9.81],[0,-5]", "--set", "time.cfl=0.2,1.0", "--set", "domain.resolution=32"]
+        scene = str(tmp_path / "fluid_sources.toml")
+        with open(scene, "w") as f:
+            f.write(FLUID_WITH_SOURCES)
+        sets = ["--set", "gravity=[0,-9.81],[0,-5]", "--set", "time.cfl=0.2,1.0"]
         builds, images = 1, ["--images"]
     outs = {}
     for tag, extra in (("shared", []), ("alone", ["--no-reuse"])):
