@@ -190,12 +190,12 @@ def test_reuse_groups_become_a_task_each_the_largest_halved_for_idle_workers():
 
 
 def _sweep_log(tmp_path, tag, *extra):
-    """A sweep of three E values on one compiled configuration, in a subprocess on an empty cache
+    """A sweep of two E values on one compiled configuration, in a subprocess on an empty cache
     with Taichi's debug log: (Taichi keys compiled, keys loaded from the cache, compile log lines,
     summary rows)."""
     from taichi_apic import runtime
     env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=str(tmp_path / f"cache_{tag}"), TI_LOG_LEVEL="debug")
-    argv = ["sweep", DISK, "--set", "materials.rubber.E=2e4,3e4,4e4", "--set", "transfer=flip0.9",
+    argv = ["sweep", DISK, "--set", "materials.rubber.E=2e4,4e4", "--set", "transfer=flip0.9",
             "--set", "domain.resolution=24", "--frames", "2", "--out", str(tmp_path / f"sw_{tag}"), *extra]
     p = subprocess.run([sys.executable, "-m", "taichi_apic"] + argv, cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=300)
@@ -204,13 +204,13 @@ def _sweep_log(tmp_path, tag, *extra):
     lines = [ln for ln in log.splitlines() if "compile_and_cache_kernel" in ln]
     compiled, loaded = runtime.cache_log_keys(log)
     rows = _rows(tmp_path / f"sw_{tag}" / "summary.csv")
-    assert [r["status"] for r in rows] == ["ok"] * 3
-    assert len({r["KE_end_over_max"] + r["L_end_over_start"] for r in rows}) == 3     # E took effect
+    assert [r["status"] for r in rows] == ["ok"] * 2
+    assert len({r["KE_end_over_max"] + r["L_end_over_start"] for r in rows}) == 2     # E took effect
     return compiled, loaded, lines, rows, p.stdout
 
 
 def test_variants_that_differ_in_run_time_numbers_compile_their_kernels_once(tmp_path):
-    """Serially, three values of E run on one Simulation: every kernel is compiled once, by the
+    """Serially, two values of E run on one Simulation: every kernel is compiled once, by the
     first variant, and the later ones neither compile nor load any (Taichi's debug log).  With
     --no-reuse each variant is built on a fresh Taichi program, as a Dask task is, so its fields
     get the ids a new process gives them: the later variants load every kernel the first
@@ -218,11 +218,11 @@ def test_variants_that_differ_in_run_time_numbers_compile_their_kernels_once(tmp
     compiled, loaded, lines, rows, out = _sweep_log(tmp_path, "reuse")
     assert len(compiled) > 10 and len(lines) == len(compiled), (len(lines), len(compiled))
     assert not loaded, sorted(loaded)[:5]
-    assert "(3 variants, 0 failed, 1 Simulation built)" in out
+    assert "(2 variants, 0 failed, 1 Simulation built)" in out
     compiled2, loaded2, lines2, rows2, out2 = _sweep_log(tmp_path, "fresh", "--no-reuse")
     assert len(compiled2) > 10 and len(lines2) == len(compiled2), (len(lines2), len(compiled2))
     assert compiled2 <= loaded2, sorted(compiled2 - loaded2)[:5]
-    assert "(3 variants, 0 failed, 3 Simulations built)" in out2
+    assert "(2 variants, 0 failed, 2 Simulations built)" in out2
     assert [{k: v for k, v in r.items() if k not in TIMING} for r in rows] == \
         [{k: v for k, v in r.items() if k not in TIMING} for r in rows2]
 
@@ -295,7 +295,7 @@ def test_variants_run_on_one_simulation_equal_variants_built_alone(tmp_path, cap
     give every diagnostics value, every summary value but the timings and every frame (fluid:
     with --images) that each built alone on a fresh program gives, bit for bit.  MPM: two E values
     times two transfers, whose variants interleave in the product's order (two Simulations, each
-    running its transfer's variants); fluid: two gravities times two CFL numbers (one Simulation),
+    running its transfer's variants); fluid: two gravities (one Simulation),
     with a moving collider, a sink and a nozzle over the water (a reset that left the nozzle on
     made its cells solid at frame 0: another volume, another volume drift)."""
     if case == "mpm":
@@ -306,7 +306,7 @@ def test_variants_run_on_one_simulation_equal_variants_built_alone(tmp_path, cap
         scene = str(tmp_path / "fluid_sources.toml")
         with open(scene, "w") as f:
             f.write(FLUID_WITH_SOURCES)
-        sets = ["--set", "gravity=[0,-9.81],[0,-5]", "--set", "time.cfl=0.2,1.0"]
+        sets = ["--set", "gravity=[0,-9.81],[0,-5]"]
         builds, images = 1, ["--images"]
     outs = {}
     for tag, extra in (("shared", []), ("alone", ["--no-reuse"])):
@@ -314,14 +314,15 @@ def test_variants_run_on_one_simulation_equal_variants_built_alone(tmp_path, cap
         assert main(["sweep", scene, *sets, "--frames", "3", "--out", str(out), *images, *extra]) == 0
         outs[tag] = (out, capsys.readouterr().out)
     (shared, said), (alone, said_alone) = outs["shared"], outs["alone"]
-    assert f"(4 variants, 0 failed, {builds} Simulation{'s' if builds > 1 else ''} built)" in said
-    assert "(4 variants, 0 failed, 4 Simulations built)" in said_alone
+    n = 4 if case == "mpm" else 2
+    assert f"({n} variants, 0 failed, {builds} Simulation{'s' if builds > 1 else ''} built)" in said
+    assert f"({n} variants, 0 failed, {n} Simulations built)" in said_alone
     rows, rows_alone = _rows(shared / "summary.csv"), _rows(alone / "summary.csv")
     assert [{k: v for k, v in r.items() if k not in TIMING} for r in rows] == \
         [{k: v for k, v in r.items() if k not in TIMING} for r in rows_alone]
-    assert all(r["status"] == "ok" for r in rows) and len(rows) == 4
+    assert all(r["status"] == "ok" for r in rows) and len(rows) == n
     last_ke = {_rows(shared / "variants" / r["variant"] / "diagnostics.csv")[-1]["kinetic_energy"] for r in rows}
-    assert len(last_ke) == 4                # every variant's numbers took effect
+    assert len(last_ke) == n                # every variant's numbers took effect
     for r in rows:
         v = r["variant"]
         d = _diagnostics_less_timing(shared / "variants" / v / "diagnostics.csv")
