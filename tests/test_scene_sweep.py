@@ -227,63 +227,6 @@ def test_variants_that_differ_in_run_time_numbers_compile_their_kernels_once(tmp
         [{k: v for k, v in r.items() if k not in TIMING} for r in rows2]
 
 
-FLUID_WITH_SOURCES = """\
-name = "fluid_sources"
-solver = "fluid"
-dim = 2
-gravity = [0.0, -9.81]
-
-[domain]
-size = [1.0, 1.0]
-resolution = 32
-boundary = "separate"
-wall_cells = 1
-
-[transfer]
-scheme = "flip"
-flip_alpha = 0.95
-
-[time]
-fps = 24
-frames = 5
-
-[materials.water]
-model = "water"
-density = 1000
-
-[[bodies]]
-shape = "box"
-material = "water"
-min = [0.0, 0.0]
-max = [0.5, 0.3]
-velocity = [0.5, 0.0]
-
-[[colliders]]
-type = "box"
-min = [0.7, 0.05]
-max = [0.8, 0.2]
-amplitude = [0.1, 0.0]
-period = 0.3
-
-[[emitters]]
-shape = "box"
-material = "water"
-min = [0.1, 0.1]
-max = [0.2, 0.2]
-velocity = [0.0, -1.0]
-mode = "fill"
-
-[[sinks]]
-shape = "box"
-min = [0.9, 0.0]
-max = [1.0, 0.5]
-
-[render]
-resolution = [64, 64]
-color_by = "speed"
-"""
-
-
 def _diagnostics_less_timing(path):
     rows = _rows(path)
     return [{k: v for k, v in r.items() if k not in ("wall_s", "pressure_seconds")} for r in rows]
@@ -296,17 +239,16 @@ def test_variants_run_on_one_simulation_equal_variants_built_alone(tmp_path, cap
     with --images) that each built alone on a fresh program gives, bit for bit.  MPM: two E values
     times two transfers, whose variants interleave in the product's order (two Simulations, each
     running its transfer's variants); fluid: two gravities (one Simulation),
-    with a moving collider, a sink and a nozzle over the water (a reset that left the nozzle on
-    made its cells solid at frame 0: another volume, another volume drift)."""
+    the fountain with one wall moving, its sinks and its nozzle in the pool (a reset that left the
+    nozzle on made its cells solid at frame 0: another volume, another volume drift)."""
     if case == "mpm":
         scene = DISK
         sets = ["--set", "materials.rubber.E=2e4,4e4", "--set", "transfer=apic,pic", "--set", "domain.resolution=24"]
         builds, images = 2, []
     else:
-        scene = str(tmp_path / "fluid_sources.toml")
-        with open(scene, "w") as f:
-            f.write(FLUID_WITH_SOURCES)
-        sets = ["--set", "gravity=[0,-9.81],[0,-5]"]
+        scene = os.path.join(ROOT, "scenes", "fountain_2d.toml")       # its nozzle lies in the pool
+        sets = ["--set", "gravity=[0,-9.81],[0,-5]", "--set", "domain.resolution=40",
+                "--set", "colliders[0].amplitude=[0.0,0.03]", "--set", "colliders[0].period=0.4"]
         builds, images = 1, ["--images"]
     outs = {}
     for tag, extra in (("shared", []), ("alone", ["--no-reuse"])):
