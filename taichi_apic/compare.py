@@ -266,18 +266,14 @@ def run_variant(name, label, scene, out, quiet, images=True, guard=False, diagno
     every frame's diagnostics row (``outputs.DiagnosticsCSV``).  ``cpu`` in the result: the
     process CPU seconds of the steps, measured as ``wall`` is (compile time taken out).
     ``reuse``: a ``Reuse`` carrying the last variant's Simulation over (dropped after a run that
-    did not end ok)."""
+    did not end ok); without one, everything is built for this variant alone."""
     from taichi_apic.render.writer import write_png_atomic
-    from taichi_apic.simulation import Simulation
-    from taichi_apic.outputs import FrameRenderer, Notices
+    from taichi_apic.outputs import Notices
     from taichi_apic.validation import DamBreak
     os.makedirs(os.path.join(out, "frames") if images else out, exist_ok=True)
-    if reuse is None:
-        sim = Simulation(scene)
-        renderer = FrameRenderer(scene, sim.capacity) if images else None
-    else:
-        sim = reuse.simulation(scene)
-        renderer = reuse.frame_renderer(scene, sim.capacity) if images else None
+    reuse = reuse if reuse is not None else Reuse()
+    sim = reuse.simulation(scene)
+    renderer = reuse.frame_renderer(scene, sim.capacity) if images else None
     dam = DamBreak.of(scene)
     rows = []
     wall = 0.0
@@ -331,19 +327,17 @@ def run_variant(name, label, scene, out, quiet, images=True, guard=False, diagno
 
     observers = [Notices(), Recorder()]
     if guard:
-        from taichi_apic.guard import Guard
-        observers.insert(1, Guard(sim) if reuse is None else reuse.guard(sim))
+        observers.insert(1, reuse.guard(sim))
     try:
         end = sim.run(observers)
     except BaseException:
-        if reuse is not None:
-            reuse.drop()
+        reuse.drop()
         raise
     finally:
         if diag is not None:
             diag.close()
     status = "ok" if end.stop is None else end.stop.reason
-    if reuse is not None and end.stop is not None:
+    if end.stop is not None:
         reuse.drop()
     failure = None
     if end.stop is not None and end.stop.reason == "guard":

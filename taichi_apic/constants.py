@@ -37,11 +37,6 @@ class Constant:
     def __float__(self):
         return self.table.values[self.index]
 
-    def set(self, value):
-        """A new value, which the compiled kernels read from their next launch on (a table
-        that compiles its numbers in refuses: its kernels hold the old value)."""
-        self.table.set(self.index, value)
-
     def rows(self, others):
         """This slot stands for a row of slots from here on: row 0 is its own, row r the r-th of
         ``others`` (Constants of the same table), read by ``get(r)`` with r known only at run
@@ -88,12 +83,10 @@ class Constants:
             self.placed = True
             self._upload()
 
-    def set(self, i: int, value):
-        """Slot ``i`` takes ``value`` (the table is written again: one kernel, the one ``place`` ran)."""
-        self.update({i: value})
-
     def update(self, values):
-        """Several slots at once ({index: value}), written to the table in one upload."""
+        """Slots take new values ({index: value}), which the compiled kernels read from their next
+        launch on: the table is written again in one upload (the kernel ``place`` ran).  A table
+        that compiles its numbers in refuses: its kernels hold the old values."""
         if not values:
             return
         if not self.placed:

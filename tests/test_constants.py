@@ -60,7 +60,7 @@ def test_a_table_without_numbers_allocates_no_field():
 def test_a_new_value_is_read_by_the_compiled_kernel_at_its_next_launch():
     r = Reader(Constants(ti.f64))
     r.read()
-    r.slots[1].set(0.7)
+    r.slots[1].table.update({r.slots[1].index: 0.7})
     r.read()
     expected = list(VALUES)
     expected[1] = 0.7
@@ -68,7 +68,7 @@ def test_a_new_value_is_read_by_the_compiled_kernel_at_its_next_launch():
     assert float(r.slots[1]) == 0.7
     fixed = Reader(compiled_in(ti.f64))
     with pytest.raises(RuntimeError, match="compiled into the kernels"):
-        fixed.slots[0].set(0.7)
+        fixed.slots[0].table.update({fixed.slots[0].index: 0.7})
 
 
 def test_another_flip_fraction_on_a_built_simulation_equals_a_fresh_build():
